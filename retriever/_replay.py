@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -109,12 +110,13 @@ class _Trace:
         self._index: dict[str, Message] | None = None
         self._cache: OrderedDict[str, Message] = OrderedDict()
 
-    def steps(self, flows: set[str], until_ns: int | None) -> Iterator[StepRecord]:
-        """Step records in tag order; from a log only those of ``flows`` before
-        ``until_ns`` are decoded (a RunResult yields all: the caller filters)."""
+    def rows(self, flows: set[str], until_ns: int | None) -> Iterator[Sequence[Any]]:
+        """Step records in tag order as rows (values in ``StepRecord.FIELDS`` order,
+        not to be changed); from a log only those of ``flows`` before ``until_ns`` are
+        decoded (a RunResult yields all: the caller filters)."""
         if self._lazy is not None:
-            return iter(self.source.steps(flows, end_ns=until_ns))
-        return iter(self.source.steps())
+            return iter(self.source._step_rows(flows, until_ns))
+        return map(_record_row, self.source.steps())
 
     def lookup(self, msg_id: str) -> Message | None:
         lazy = self._lazy
@@ -227,23 +229,6 @@ def replay(
         by_name[name] = _swap_in(by_name[name], repl)
         chosen.add(name)
 
-    # Per consumer: (port, producer, producer re-executed?, plain Latest?).
-    ports: dict[str, list[tuple[Port, str, bool, bool]]] = {n: [] for n in by_name}
-    port_names: dict[str, list[str]] = {n: [] for n in by_name}
-    for e in pipe.edges:
-        c, p = e.consumer.name, e.producer.name
-        port = make_port(e.port, e.where, e.sync, p)
-        plain = isinstance(port, LatestPort) and port.plain_latest
-        ports[c].append((port, p, p in chosen, plain))
-        port_names[c].append(e.port)
-    ctxs: dict[str, StepContext] = {}
-    for n in sorted(chosen):
-        f = by_name[n]
-        f._report = _ignore_fault  # replay feeds what was recorded; it decides no faults
-        seed_flow(f, trace.seed)
-        f.reset()
-        ctxs[n] = StepContext(f, port_names[n])
-
     # Outputs of re-executed flows that a re-executed flow reads; nothing else is kept.
     produced: dict[str, Message] = {}
     keep = {
@@ -251,122 +236,204 @@ def replay(
         for e in pipe.edges
         if e.producer.name in chosen and e.consumer.name in chosen
     }
-    seqs: dict[str, int] = {}
+    inputs: dict[str, list[_Input]] = {n: [] for n in chosen}
+    for e in pipe.edges:
+        c, p = e.consumer.name, e.producer.name
+        if c in chosen:
+            inputs[c].append(_Input(make_port(e.port, e.where, e.sync, p), p, p in chosen))
     report = ReplayReport(flows=tuple(sorted(chosen)))
+    runners: dict[str, _FlowReplay] = {}
+    for n in sorted(chosen):
+        f = by_name[n]
+        f._report = _ignore_fault  # replay feeds what was recorded; it decides no faults
+        seed_flow(f, trace.seed)
+        f.reset()
+        runners[n] = _FlowReplay(f, inputs[n], trace, produced, keep, report)
+
     until_ns = None if until is None else round(until * 1e9)
-    for i, rec in enumerate(trace.steps(chosen, until_ns)):
+    for i, row in enumerate(trace.rows(chosen, until_ns)):
         if progress is not None and i % 1000 == 0:
             progress(i)
-        if until_ns is not None and rec.tag[0] >= until_ns:
+        if until_ns is not None and row[_TAG][0] >= until_ns:
             break
-        if rec.flow not in chosen:
+        run = runners.get(row[_FLOW])
+        if run is None:
             continue
         report.steps += 1
-        if rec.skipped is not None:
+        if row[_SKIPPED] is not None:
             continue
         report.executed += 1
-        _replay_step(rec, ctxs[rec.flow], ports[rec.flow], trace, produced, keep, seqs, report)
+        run(row)
     return report
 
 
-def _port_meta(facts: list[tuple[str, list[Message], bool, bool, int]], t_ns: int) -> dict:
-    """``inp.meta`` of a replayed step, built only if the step reads it."""
-    return {
-        name: PortMeta(
-            tuple(m.id for m in msgs),
-            tuple((t_ns - m.t_ns) / 1e9 for m in msgs),
-            stale=stale,
-            late=late,
-            missing=not msgs,
-            dropped=dropped,
+# A step record as a row: its values in StepRecord.FIELDS order (how the log stores them).
+_FLOW, _TICK, _TAG, _CONSUMED, _OUTPUTS, _HASHES, _SKIPPED, _LATE = range(8)
+_EVENTS, _DETAIL = 10, 11
+_NOTHING: tuple[str, ...] = ()  # the IDs of a port the record does not list
+_fields = attrgetter(*StepRecord.FIELDS)
+
+
+def _record_row(rec: StepRecord) -> Sequence[Any]:
+    t, m = rec.tag
+    row = list(_fields(rec))
+    row[_TAG] = (t, m)
+    for i in (_OUTPUTS, _HASHES, _LATE, _EVENTS):
+        row[i] = list(row[i])
+    return row
+
+
+class _Input:
+    """One input port of a re-executed flow, and the messages its last step got: a
+    high-rate consumer of a slower stream gets the same message many steps running,
+    so those steps reuse the lookup (and, for a plain ``Latest``, the value)."""
+
+    __slots__ = ("default", "ids", "msgs", "name", "own", "plain", "port", "producer", "stream")
+
+    def __init__(self, port: Port, producer: str, own: bool) -> None:
+        self.port = port
+        self.name = port.name
+        self.producer = producer
+        self.own = own  # the producer is re-executed: its messages are recomputed
+        # Latest without a contract: the message's value, or the default.
+        self.plain = isinstance(port, LatestPort) and port.plain_latest
+        self.default = port.policy.default if self.plain else None
+        self.ids: Sequence[str] | None = None  # the IDs last fetched...
+        self.msgs: list[Message] = []  # ...their messages...
+        self.stream: Stream | None = None  # ...and as a Stream (non-plain ports)
+
+    def selection(self) -> Selection:
+        n = len(self.msgs)
+        if isinstance(self.port, LatestPort):
+            return 0 if n else None
+        if isinstance(self.port, ChunkPort):
+            return tuple(range(n)) if n else None
+        return range(n)
+
+
+class _FlowReplay:
+    """Re-executes the records of one flow (``__call__(row)``) and compares them."""
+
+    def __init__(
+        self,
+        flow: Flow,
+        inputs: list[_Input],
+        trace: _Trace,
+        produced: dict[str, Message],
+        keep: set[str],
+        report: ReplayReport,
+    ) -> None:
+        self.ctx = StepContext(flow, [i.name for i in inputs])
+        self.name = flow.name
+        self.inputs = inputs
+        self.plain = all(i.plain for i in inputs)
+        self.lookup = trace.lookup
+        self.produced = produced
+        # Per output: [stream name, next seq, kept for a re-executed consumer?]
+        self.outs: dict[str, list[Any]] = {}
+        for o in self.ctx.outputs:
+            sname = f"{flow.name}.{o}"
+            self.outs[o] = [sname, 0, sname in keep]
+        self.divergences = report.divergences
+
+    def diverge(self, row: Sequence[Any], kind: str, expected: Any, got: Any) -> None:
+        t, m = row[_TAG]
+        consumed = {p: list(ids) for p, ids in row[_CONSUMED].items()}
+        self.divergences.append(
+            Divergence(self.name, row[_TICK], (t, m), kind, consumed, expected, got)
         )
-        for name, msgs, stale, late, dropped in facts
-    }
 
-
-def _replay_step(
-    rec: StepRecord,
-    ctx: StepContext,
-    ports: list[tuple[Port, str, bool, bool]],
-    trace: _Trace,
-    produced: dict[str, Message],
-    keep: set[str],
-    seqs: dict[str, int],
-    report: ReplayReport,
-) -> None:
-    t_ns = rec.tag[0]
-    consumed = rec.consumed
-    late_ports = rec.late
-    dropped_by_port = (rec.detail or {}).get("dropped") if rec.detail else None
-    values: list[Any] = []
-    facts: list[tuple[str, list[Message], bool, bool, int]] = []
-    applies = []
-    lookup = trace.lookup
-    for port, producer, own, plain in ports:
-        name = port.name
-        msgs: list[Message] = []
-        for mid in consumed.get(name, ()):
+    def fetch(self, inp: _Input, ids: Sequence[str], row: Sequence[Any]) -> bool:
+        """Look up the messages ``ids`` for ``inp``; False (a divergence reported) if
+        one is not there."""
+        own, produced, lookup = inp.own, self.produced, self.lookup
+        msgs = []
+        for mid in ids:
             m = produced.get(mid) if own else lookup(mid)
             # A message logged as IDs only has no value to feed (``logged`` is False).
             if m is None or (not own and not getattr(m, "logged", True)):
-                report.divergences.append(
-                    Divergence(rec.flow, rec.tick, rec.tag, "missing_input", consumed, mid, None)
-                )
-                return
+                self.diverge(row, "missing_input", mid, None)
+                return False
             msgs.append(m)
-        dropped = dropped_by_port.get(name, 0) if dropped_by_port else 0
-        if plain:  # Latest without a contract: the message's value, or the default
-            values.append(msgs[0].value if msgs else port.policy.default)
-            facts.append((name, msgs, False, name in late_ports, dropped))
-            continue
-        stream = Stream.of(f"{producer}.?", msgs)
-        sel: Selection = None
-        if isinstance(port, LatestPort):
-            sel = 0 if msgs else None
-        elif isinstance(port, ChunkPort):
-            sel = tuple(range(len(msgs))) if msgs else None
-        else:
-            sel = range(len(msgs))
-        r = port.resolve(stream, sel, t_ns, dropped)
-        values.append(r.value)
-        facts.append((name, msgs, r.stale, name in late_ports, dropped))
-        if r.commit is not None:
-            applies.append((port, r.commit))
-    for port, commit in applies:
-        port.apply(commit)
-    try:
-        outs, events = call_step(ctx, values, (_port_meta, facts, t_ns), t_ns, rec.tick)
-    except Exception as e:
-        report.divergences.append(
-            Divergence(rec.flow, rec.tick, rec.tag, "error", consumed, rec.outputs, repr(e))
-        )
-        return
-    ids, hashes = [], []
-    for out, value in outs:
-        sname = f"{ctx.name}.{out}"
-        seq = seqs.get(sname, 0)
-        seqs[sname] = seq + 1
-        if type(value) is np.ndarray:
-            value.flags.writeable = False  # as the backends hand outputs on
-        mid = f"{sname}#{seq}"
-        if sname in keep:
-            produced[mid] = Message(sname, seq, 0, t_ns, value)
-        ids.append(mid)
-        try:
-            hashes.append(hash_value(value))
-        except TypeError as e:
-            hashes.append(f"<unhashable: {e}>")
-    if ids != list(rec.outputs):
-        report.divergences.append(
-            Divergence(rec.flow, rec.tick, rec.tag, "outputs", consumed, list(rec.outputs), ids)
-        )
-    elif hashes != list(rec.output_hashes):
-        report.divergences.append(
-            Divergence(
-                rec.flow, rec.tick, rec.tag, "hash", consumed, list(rec.output_hashes), hashes
+        inp.ids, inp.msgs, inp.stream = ids, msgs, None
+        return True
+
+    def __call__(self, row: Sequence[Any]) -> None:
+        t_ns = row[_TAG][0]
+        consumed = row[_CONSUMED]
+        values: list[Any] = []
+        stale: list[bool] | None = None if self.plain else []
+        applies = []
+        for inp in self.inputs:
+            ids = consumed.get(inp.name, _NOTHING)
+            if ids != inp.ids and not self.fetch(inp, ids, row):
+                return
+            msgs = inp.msgs
+            if inp.plain:
+                values.append(msgs[0].value if msgs else inp.default)
+                if stale is not None:
+                    stale.append(False)
+                continue
+            assert stale is not None
+            stream = inp.stream
+            if stream is None:
+                stream = inp.stream = Stream.of(f"{inp.producer}.?", msgs)
+            detail = row[_DETAIL]
+            dropped = detail.get("dropped") if detail else None
+            r = inp.port.resolve(
+                stream, inp.selection(), t_ns, dropped.get(inp.name, 0) if dropped else 0
             )
+            values.append(r.value)
+            stale.append(r.stale)
+            if r.commit is not None:
+                applies.append((inp.port, r.commit))
+        for port, commit in applies:
+            port.apply(commit)
+        meta = (_port_meta, self.inputs, stale, row, t_ns)
+        try:
+            outs, events = call_step(self.ctx, values, meta, t_ns, row[_TICK])
+        except Exception as e:
+            self.diverge(row, "error", list(row[_OUTPUTS]), repr(e))
+            return
+        ids, hashes = [], []
+        for out, value in outs:
+            o = self.outs[out]
+            sname, seq, kept = o
+            o[1] = seq + 1
+            if type(value) is np.ndarray:
+                value.flags.writeable = False  # as the backends hand outputs on
+            mid = f"{sname}#{seq}"
+            if kept:
+                self.produced[mid] = Message(sname, seq, 0, t_ns, value)
+            ids.append(mid)
+            try:
+                hashes.append(hash_value(value))
+            except TypeError as e:
+                hashes.append(f"<unhashable: {e}>")
+        if ids != row[_OUTPUTS]:
+            self.diverge(row, "outputs", list(row[_OUTPUTS]), ids)
+        elif hashes != row[_HASHES]:
+            self.diverge(row, "hash", list(row[_HASHES]), hashes)
+        elif events != row[_EVENTS]:
+            self.diverge(row, "events", list(row[_EVENTS]), events)
+
+
+def _port_meta(
+    inputs: list[_Input], stale: list[bool] | None, row: Sequence[Any], t_ns: int
+) -> dict[str, PortMeta]:
+    """``inp.meta`` of a replayed step, built only if the step reads it (so during the
+    step: ``inputs`` still hold the messages it got)."""
+    late = row[_LATE]
+    detail = row[_DETAIL]
+    dropped = (detail.get("dropped") if detail else None) or {}
+    return {
+        i.name: PortMeta(
+            tuple(m.id for m in i.msgs),
+            tuple((t_ns - m.t_ns) / 1e9 for m in i.msgs),
+            stale=stale[k] if stale is not None else False,
+            late=i.name in late,
+            missing=not i.msgs,
+            dropped=dropped.get(i.name, 0),
         )
-    elif events != list(rec.events):
-        report.divergences.append(
-            Divergence(rec.flow, rec.tick, rec.tag, "events", consumed, list(rec.events), events)
-        )
+        for k, i in enumerate(inputs)
+    }

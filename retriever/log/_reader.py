@@ -280,6 +280,7 @@ class _Scan:
         self.expect_index: dict[int, list[tuple[int, int]]] = {}
         self.messages: list[_Msg] = []
         self.steps: list[_Step] = []
+        self.exact_batches: set[tuple[int, int]] = set()  # batches in the writer's layout
         self.faults: list[tuple[int, int, Fault]] = []
         self.drops: list[tuple[int, int, Drop]] = []
         self.stats: list[tuple[int, int, bytes]] = []
@@ -584,13 +585,15 @@ class _Scan:
                 raise ValueError("step record without a flow name")
             self.steps.append((_tag_key(d["tag"]), flow, *self._keep(payload), -1))
         elif kind == "steps":
-            fields = d["fields"]
+            fields, rows = d["fields"], d["rows"]
             fi, ti = fields.index("flow"), fields.index("tag")
             seg, a, b = self._keep(payload)
-            for i, row in enumerate(d["rows"]):
+            for i, row in enumerate(rows):
                 if type(row[fi]) is not str:
                     raise ValueError("step record without a flow name")
                 self.steps.append((_tag_key(row[ti]), row[fi], seg, a, b, i))
+            if fields == _STEP_FIELDS and all(map(_exact_row, rows)):
+                self.exact_batches.add((seg, a))
         elif kind == "fault":
             self.faults.append((_tag_key(d["tag"]), len(self.faults), Fault.from_dict(d)))
         elif kind == "drop":
@@ -693,7 +696,10 @@ class LogReader:
         self._inline = scan.inline
         self._cache = scan.cache
         self._cache_bytes = scan.cache_bytes
-        self._batch_cache: OrderedDict[tuple[int, int], list[Any]] = OrderedDict()
+        self._exact_batches = scan.exact_batches
+        self._batch_cache: OrderedDict[tuple[int, int], tuple[list[Any], list[Any], bool]] = (
+            OrderedDict()
+        )
         self._msgs = sorted(scan.messages)
         self._steps = sorted(scan.steps)
         self._faults = [f for *_, f in sorted(scan.faults, key=lambda e: e[:2])]
@@ -863,29 +869,57 @@ class LogReader:
         except ValueError as e:
             raise LogError(f"{self._name}: cannot decode a record read earlier: {e}") from e
 
+    def _batch(self, seg: int, a: int, b: int) -> tuple[list[Any], list[Any], bool]:
+        """A step-record batch: ``(fields, rows, exact)``; ``exact`` when :func:`open`
+        found it in the writer's layout (:func:`_exact_row`). The last few are kept
+        decoded."""
+        key = (seg, a)
+        batch = self._batch_cache.get(key)
+        if batch is None:
+            raw = self._decode(seg, a, b)
+            batch = (raw["fields"], raw["rows"], key in self._exact_batches)
+            self._batch_cache[key] = batch
+            if len(self._batch_cache) > 8:
+                self._batch_cache.popitem(last=False)
+        return batch
+
     def _step(self, seg: int, a: int, b: int, row: int) -> StepRecord:
+        d: Any
         if row < 0:
             d = self._decode(seg, a, b)
         else:
-            key = (seg, a)
-            batch = self._batch_cache.get(key)
-            if batch is None:
-                raw = self._decode(seg, a, b)
-                batch = [raw["fields"], raw["rows"]]
-                self._batch_cache[key] = batch
-                if len(self._batch_cache) > 8:
-                    self._batch_cache.popitem(last=False)
-            fields, rows = batch
-            if fields == _STEP_FIELDS:
-                try:
-                    return _step_row(rows[row])
-                except Exception as e:
-                    raise LogError(f"{self._name}: malformed step record {rows[row]!r}: {e}") from e
-            d = dict(zip(fields, rows[row], strict=True))
+            fields, rows, exact = self._batch(seg, a, b)
+            if exact:
+                return _step_row(rows[row])
+            d = rows[row]
         try:
-            return StepRecord.from_dict(d)
+            return StepRecord.from_dict(d if row < 0 else dict(zip(fields, d, strict=True)))
         except Exception as e:
             raise LogError(f"{self._name}: malformed step record {d!r}: {e}") from e
+
+    def _step_rows(self, flows: Collection[str], end_ns: int | None) -> Iterator[list[Any]]:
+        """The records ``steps(flows, end_ns=end_ns)`` yields, as rows (values in
+        ``StepRecord.FIELDS`` order) — replay's hot path. Rows in the writer's layout
+        are handed out as decoded, without building a record: they may be shared with
+        later calls, so callers must not change them."""
+        lo, hi = self._step_range(None, end_ns)
+        steps = self._steps
+        last_seg = last_a = -3
+        rows: list[Any] = []
+        exact = False
+        for i in range(lo, hi):
+            _, name, seg, a, b, row = steps[i]
+            if name not in flows:
+                continue
+            if row >= 0:
+                if a != last_a or seg != last_seg:
+                    _, rows, exact = self._batch(seg, a, b)
+                    last_seg, last_a = seg, a
+                if exact:
+                    yield rows[row]
+                    continue
+            rec = self._step(seg, a, b, row)
+            yield [getattr(rec, f) for f in StepRecord.FIELDS]
 
     def _message(self, e: _Msg, values: bool) -> LoggedMessage:
         key, stream, seq, t_ns, wall, logged, seg, a, b = e
@@ -907,23 +941,42 @@ class LogReader:
 _STEP_FIELDS = list(StepRecord.FIELDS)
 
 
+def _exact_row(row: Any) -> bool:
+    """Whether ``row`` has the types the writer gives a record's fields (the flow and
+    the tag were checked at :func:`open`)."""
+    return (
+        type(row) is list
+        and len(row) == 12
+        and type(row[1]) is int
+        and type(row[3]) is dict
+        and type(row[4]) is list
+        and type(row[5]) is list
+        and (row[6] is None or type(row[6]) is str)
+        and type(row[7]) is list
+        and type(row[8]) is int
+        and type(row[9]) is int
+        and type(row[10]) is list
+        and (row[11] is None or type(row[11]) is dict)
+        and all(type(ids) is list for ids in row[3].values())
+    )
+
+
 def _step_row(row: list[Any]) -> StepRecord:
-    """``StepRecord.from_dict(dict(zip(StepRecord.FIELDS, row)))``, without the dict
-    (the writer's batch layout; this is the hot path of replay)."""
+    """The record of an exact row (:func:`_exact_row`): fresh containers, since the
+    decoded batch is shared."""
     flow, tick, tag, consumed, outputs, hashes, skipped, late, ws, we, events, detail = row
-    t, m = tag
     return StepRecord(
         flow,
-        int(tick),
-        (int(t), int(m)),
-        {p: list(ids) for p, ids in consumed.items()},
-        list(outputs),
-        list(hashes),
+        tick,
+        (tag[0], tag[1]),
+        {p: ids[:] for p, ids in consumed.items()},
+        outputs[:],
+        hashes[:],
         skipped,
-        list(late) if late else [],
-        int(ws or 0),
-        int(we or 0),
-        list(events) if events else [],
+        late[:],
+        ws,
+        we,
+        events[:],
         detail,
     )
 
