@@ -139,7 +139,8 @@ def decode(data: bytes) -> Any:
 
 
 _ND = b"\x00ndarray\x00"  # cannot begin a msgpack encoding of one value
-_ND_HEADS: dict[tuple[str, tuple[int, ...]], bytes] = {}  # (dtype, shape) -> hash prefix
+# (dtype, shape) -> a hash fed with the prefix for arrays of that kind, copied per value.
+_ND_HEADS: dict[tuple[np.dtype[Any], tuple[int, ...]], Any] = {}
 
 
 def hash_value(value: Any) -> str:
@@ -149,16 +150,19 @@ def hash_value(value: Any) -> str:
     bytes directly, without building the msgpack encoding; everything else from its
     encoding. Both are functions of content only, so a value hashes the same before
     and after a round trip through a log."""
-    if isinstance(value, np.generic):  # a numpy scalar decodes as a 0-d array
-        value = np.asarray(value)
-    if type(value) is np.ndarray and not value.dtype.hasobject:
-        head = (value.dtype.str, value.shape)
-        prefix = _ND_HEADS.get(head)
-        if prefix is None:
-            if len(_ND_HEADS) > 4096:  # many shapes (variable-length outputs): start over
-                _ND_HEADS.clear()
-            prefix = _ND_HEADS[head] = _ND + f"{head[0]}{head[1]!r}".encode()
-        h = hashlib.blake2b(prefix, digest_size=8)
-        h.update(value.data if value.flags.c_contiguous else value.tobytes())
-        return h.hexdigest()
-    return hashlib.blake2b(_pack(value), digest_size=8).hexdigest()
+    if type(value) is not np.ndarray:
+        if not isinstance(value, np.generic):
+            return hashlib.blake2b(_pack(value), digest_size=8).hexdigest()
+        value = np.asarray(value)  # a numpy scalar decodes as a 0-d array
+    head = (value.dtype, value.shape)
+    base = _ND_HEADS.get(head)
+    if base is None:
+        if value.dtype.hasobject:
+            _pack(value)  # raises the TypeError encode gives object arrays
+        if len(_ND_HEADS) > 4096:  # many shapes (variable-length outputs): start over
+            _ND_HEADS.clear()
+        prefix = _ND + f"{value.dtype.str}{value.shape!r}".encode()
+        base = _ND_HEADS[head] = hashlib.blake2b(prefix, digest_size=8)
+    h = base.copy()
+    h.update(value if value.flags.c_contiguous else value.tobytes())
+    return h.hexdigest()
