@@ -108,8 +108,9 @@ class LoggedMessage(Message):
 
 # Index entries. Payloads are located by (seg, start, end): seg >= 0 is a chunk number
 # and start/end are offsets in its uncompressed records; seg == -1 means file offsets;
-# seg == -2 means kept in memory (start indexes the inline list). Step records and small
-# messages are kept, so reading them never re-reads chunks full of camera frames.
+# seg == -2 means kept in memory (start indexes the inline list). Step records and the
+# values of small messages (their encoding, without the envelope) are kept, so reading
+# them never re-reads chunks full of camera frames.
 # message: (tag_key, stream, seq, t_ns, wall_ns, logged, seg, start, end)
 # step:    (tag_key, flow, seg, start, end, row)    row -1: one record per MCAP message
 _Msg = tuple[int, str, int, int, int, bool, int, int, int]
@@ -574,8 +575,8 @@ class _Scan:
                 raise ValueError(f"message envelope does not match channel {topic!r}")
             if tag[0] != log_time:
                 raise ValueError("message log time is not its tag time")
-            if len(payload) <= _INLINE:
-                seg, a, b = self._keep(payload)
+            if value is not None and len(payload) <= _INLINE:
+                seg, a, b = self._keep(value)  # the encoded value alone: no envelope to parse
             self.messages.append((key, topic, seq, t_ns, pub, value is not None, seg, a, b))
             return
         d = _decode(payload)
@@ -927,7 +928,7 @@ class LogReader:
         if values and logged:
             payload = self._payload(seg, a, b)
             try:
-                raw = _envelope(payload)[1]
+                raw = payload if seg == -2 else _envelope(payload)[1]
                 if raw is None:
                     raise ValueError("the value recorded at open is missing")
                 value = _decode(raw)
