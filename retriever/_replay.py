@@ -288,7 +288,18 @@ class _Input:
     high-rate consumer of a slower stream gets the same message many steps running,
     so those steps reuse the lookup (and, for a plain ``Latest``, the value)."""
 
-    __slots__ = ("default", "ids", "msgs", "name", "own", "plain", "port", "producer", "stream")
+    __slots__ = (
+        "default",
+        "ids",
+        "msgs",
+        "name",
+        "own",
+        "plain",
+        "port",
+        "producer",
+        "stream",
+        "value",
+    )
 
     def __init__(self, port: Port, producer: str, own: bool) -> None:
         self.port = port
@@ -300,7 +311,8 @@ class _Input:
         self.default = port.policy.default if self.plain else None
         self.ids: Sequence[str] | None = None  # the IDs last fetched...
         self.msgs: list[Message] = []  # ...their messages...
-        self.stream: Stream | None = None  # ...and as a Stream (non-plain ports)
+        self.stream: Stream | None = None  # ...as a Stream (non-plain ports)...
+        self.value: Any = self.default  # ...and the value they give (plain ports)
 
     def selection(self) -> Selection:
         n = len(self.msgs)
@@ -356,28 +368,29 @@ class _FlowReplay:
                 return False
             msgs.append(m)
         inp.ids, inp.msgs, inp.stream = ids, msgs, None
+        if inp.plain:
+            inp.value = msgs[0].value if msgs else inp.default
         return True
 
-    def __call__(self, row: Sequence[Any]) -> None:
-        t_ns = row[_TAG][0]
-        consumed = row[_CONSUMED]
+    def resolve(
+        self, row: Sequence[Any], t_ns: int, consumed: Mapping[str, Sequence[str]]
+    ) -> tuple[list[Any], list[bool]] | None:
+        """The step's input values and stale flags through the ports' sync policies
+        (the ports' state changes are applied); None if an input is missing."""
         values: list[Any] = []
-        stale: list[bool] | None = None if self.plain else []
+        stale: list[bool] = []
         applies = []
         for inp in self.inputs:
             ids = consumed.get(inp.name, _NOTHING)
             if ids != inp.ids and not self.fetch(inp, ids, row):
-                return
-            msgs = inp.msgs
+                return None
             if inp.plain:
-                values.append(msgs[0].value if msgs else inp.default)
-                if stale is not None:
-                    stale.append(False)
+                values.append(inp.value)
+                stale.append(False)
                 continue
-            assert stale is not None
             stream = inp.stream
             if stream is None:
-                stream = inp.stream = Stream.of(f"{inp.producer}.?", msgs)
+                stream = inp.stream = Stream.of(f"{inp.producer}.?", inp.msgs)
             detail = row[_DETAIL]
             dropped = detail.get("dropped") if detail else None
             r = inp.port.resolve(
@@ -389,6 +402,24 @@ class _FlowReplay:
                 applies.append((inp.port, r.commit))
         for port, commit in applies:
             port.apply(commit)
+        return values, stale
+
+    def __call__(self, row: Sequence[Any]) -> None:
+        t_ns = row[_TAG][0]
+        consumed = row[_CONSUMED]
+        stale: list[bool] | None = None
+        if self.plain:  # the common case, inline: each value is the one fetched
+            values = []
+            for inp in self.inputs:
+                ids = consumed.get(inp.name, _NOTHING)
+                if ids != inp.ids and not self.fetch(inp, ids, row):
+                    return
+                values.append(inp.value)
+        else:
+            resolved = self.resolve(row, t_ns, consumed)
+            if resolved is None:
+                return
+            values, stale = resolved
         meta = (_port_meta, self.inputs, stale, row, t_ns)
         try:
             outs, events = call_step(self.ctx, values, meta, t_ns, row[_TICK])
