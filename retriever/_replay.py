@@ -133,7 +133,7 @@ class _Trace:
             return None
         m = lazy[msg_id]
         if type(m.value) is np.ndarray:
-            m.value.flags.writeable = False
+            m.value.setflags(write=False)
         cache[msg_id] = m
         if len(cache) > self._CACHE:
             cache.popitem(last=False)
@@ -251,6 +251,7 @@ def replay(
         runners[n] = _FlowReplay(f, inputs[n], trace, produced, keep, report)
 
     until_ns = None if until is None else round(until * 1e9)
+    steps = executed = 0
     for i, row in enumerate(trace.rows(chosen, until_ns)):
         if progress is not None and i % 1000 == 0:
             progress(i)
@@ -259,11 +260,12 @@ def replay(
         run = runners.get(row[_FLOW])
         if run is None:
             continue
-        report.steps += 1
+        steps += 1
         if row[_SKIPPED] is not None:
             continue
-        report.executed += 1
+        executed += 1
         run(row)
+    report.steps, report.executed = steps, executed
     return report
 
 
@@ -432,7 +434,7 @@ class _FlowReplay:
             sname, seq, kept = o
             o[1] = seq + 1
             if type(value) is np.ndarray:
-                value.flags.writeable = False  # as the backends hand outputs on
+                value.setflags(write=False)  # as the backends hand outputs on
             mid = f"{sname}#{seq}"
             if kept:
                 self.produced[mid] = Message(sname, seq, 0, t_ns, value)
