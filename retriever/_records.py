@@ -28,6 +28,11 @@ def key_tag(key: int) -> Tag:
     return (key >> MICRO_BITS, key & MICRO_MAX)
 
 
+RawMessage = tuple[str, int, int, int, int, bytes | None]
+"""A message as the runtime hands it to the log writer (``LogWriter.step_raw``): stream,
+seq, tag key, event time (ns), wall time (ns), codec bytes of the value (None: ID only)."""
+
+
 class Message:
     """One message on a stream: ``id = "<flow>.<output>#<seq>"``.
 

@@ -27,23 +27,26 @@ from __future__ import annotations
 
 import collections
 import importlib.metadata
+import itertools
 import json
 import math
 import os
 import platform
 import stat
+import struct
 import sys
 import threading
 import time
 import weakref
 import zlib
+from collections.abc import Callable, Sequence
 from typing import IO, Any
 
 import msgpack
 
 from .. import _codec
 from .._errors import ConfigError, LogError
-from .._records import MICRO_BITS, MICRO_MAX, Drop, Fault, Message, StepRecord
+from .._records import MICRO_BITS, MICRO_MAX, Drop, Fault, Message, RawMessage, StepRecord
 from . import _format as fmt
 from ._deps import require_mcap
 
@@ -57,7 +60,7 @@ _DRAIN = 0.02  # seconds between the writer thread's passes over the queue
 _U64 = 1 << 64
 
 # Queue item kinds (first tuple element).
-_MSG, _STEP, _FAULT, _DROP, _STATS = range(5)
+_MSG, _STEP, _RAW, _FAULT, _DROP, _STATS = range(6)
 _STOP = object()
 
 
@@ -118,6 +121,236 @@ def _resolve_compression(name: str) -> str:
     return "none"
 
 
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel, seq, times
+_MSG_HEAD_LEN = _MSG_HEAD.size - 9  # the fixed fields counted in the record length
+
+
+class _Mcap:
+    """The MCAP writer of a log: the bytes ``mcap.writer.Writer`` writes (chunked, every
+    index, statistics, summary offsets and CRCs), with a lean Message path.
+
+    mcap-python spends ~5 µs of Python per message (a dataclass, a dozen stream writes
+    and seeks); a sim run logs one message per step, so here a Message record is one
+    ``struct.pack`` into a list of chunk pieces and its index entry is packed per chunk.
+    The other records are rare and written with ``mcap.records``.
+    ``tests/log/test_writer_mcap.py`` checks the output against ``mcap.writer.Writer``
+    byte for byte.
+    """
+
+    def __init__(self, mcap: Any, stream: IO[bytes], *, chunk_size: int, compression: str) -> None:
+        self._rec = mcap.records
+        self._opcode = mcap.opcode.Opcode
+        self._magic: bytes = mcap.writer.MCAP0_MAGIC
+        self._stream = stream
+        self._chunk_size = chunk_size
+        self._compression = "" if compression == "none" else compression
+        self._compress: Callable[[bytes], bytes] | None = None
+        if compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        elif compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.compress
+        self._rb = mcap.data_stream.RecordBuilder()
+        self._crc = 0  # of the data section
+        self._schemas: list[Any] = []
+        self._channels: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+        self._chunk_indexes: list[Any] = []
+        # the open chunk: its pieces, their length, and per channel [(log time, offset)]
+        self._parts: list[bytes] = []
+        self._size = 0
+        self._index: dict[int, list[tuple[int, int]]] = {}
+        self._messages = 0  # in the open chunk
+        self._message_count = 0
+        self._channel_counts: dict[int, int] = {}
+        self._start_time = 0
+        self._end_time = 0
+
+    def _write(self, data: bytes) -> None:
+        self._crc = zlib.crc32(data, self._crc)
+        self._stream.write(data)
+
+    def _flush_rb(self) -> None:
+        self._write(self._rb.end())
+
+    def start(self, profile: str, library: str) -> None:
+        self._stream.write(self._magic)
+        self._crc = zlib.crc32(self._magic)
+        self._rec.Header(profile, library).write(self._rb)
+        self._flush_rb()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        offset = self._stream.tell()
+        self._rec.Metadata(name=name, metadata=data).write(self._rb)
+        self._metadata_indexes.append(
+            self._rec.MetadataIndex(offset=offset, length=self._rb.count, name=name)
+        )
+        self._flush_rb()
+
+    def _chunk_record(self, record: Any) -> None:
+        rb = self._rb
+        record.write(rb)
+        data = rb.end()
+        self._parts.append(data)
+        self._size += len(data)
+        if self._size > self._chunk_size:
+            self._finish_chunk()
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = self._rec.Schema(
+            id=len(self._schemas) + 1, data=data, encoding=encoding, name=name
+        )
+        self._schemas.append(schema)
+        self._chunk_record(schema)
+        return int(schema.id)
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        channel = self._rec.Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata={},
+        )
+        self._channels.append(channel)
+        self._chunk_record(channel)
+        return int(channel.id)
+
+    def add_message(
+        self, channel: int, log_time: int, data: bytes, publish_time: int, sequence: int
+    ) -> None:
+        n = len(data)
+        head = _MSG_HEAD.pack(0x05, _MSG_HEAD_LEN + n, channel, sequence, log_time, publish_time)
+        index = self._index.get(channel)
+        if index is None:
+            index = self._index[channel] = []
+        index.append((log_time, self._size))
+        self._parts += (head, data)
+        self._size += _MSG_HEAD.size + n
+        self._messages += 1
+        if self._size > self._chunk_size:
+            self._finish_chunk()
+
+    def _finish_chunk(self) -> None:
+        if not self._messages:
+            return  # schemas and channels wait for the chunk of the next message
+        rec, index = self._rec, self._index
+        data = b"".join(self._parts)
+        start = min(min(entries)[0] for entries in index.values())
+        end = max(max(entries)[0] for entries in index.values())
+        if self._message_count == 0:
+            self._start_time = start
+        self._start_time = min(self._start_time, start)
+        self._end_time = max(self._end_time, end)
+        counts = self._channel_counts
+        for ch, entries in index.items():
+            counts[ch] = counts.get(ch, 0) + len(entries)
+        self._message_count += self._messages
+        packed = data if self._compress is None else self._compress(data)
+        chunk = rec.Chunk(
+            compression=self._compression,
+            data=packed,
+            message_start_time=start,
+            message_end_time=end,
+            uncompressed_crc=zlib.crc32(data),
+            uncompressed_size=len(data),
+        )
+        chunk_start = self._stream.tell()
+        chunk.write(self._rb)
+        chunk_length = self._rb.count
+        self._flush_rb()
+        offsets: dict[int, int] = {}
+        pos = chunk_start + chunk_length
+        pieces = []
+        for ch, entries in index.items():
+            offsets[ch] = pos
+            n = len(entries)
+            pieces.append(
+                struct.pack(
+                    f"<BQHI{2 * n}Q",
+                    self._opcode.MESSAGE_INDEX,
+                    6 + 16 * n,
+                    ch,
+                    16 * n,
+                    *itertools.chain.from_iterable(entries),
+                )
+            )
+            pos += 15 + 16 * n
+        indexes = b"".join(pieces)
+        self._write(indexes)
+        self._chunk_indexes.append(
+            rec.ChunkIndex(
+                message_start_time=start,
+                message_end_time=end,
+                chunk_start_offset=chunk_start,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=len(indexes),
+                compression=self._compression,
+                compressed_size=len(packed),
+                uncompressed_size=len(data),
+            )
+        )
+        self._parts = []
+        self._size = 0
+        self._index = {}
+        self._messages = 0
+
+    def flush(self) -> None:
+        """Close the open chunk (if it holds a message) and flush the stream."""
+        self._finish_chunk()
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """The summary section and the footer (the stream stays open)."""
+        rec, op = self._rec, self._opcode
+        self._finish_chunk()
+        rec.DataEnd(self._crc).write(self._rb)
+        self._flush_rb()
+        summary_start = self._stream.tell()
+        sb = self._rb
+        offsets = []
+
+        def group(opcode: int, records: list[Any]) -> None:
+            begin = sb.count
+            for r in records:
+                r.write(sb)
+            offsets.append(rec.SummaryOffset(opcode, summary_start + begin, sb.count - begin))
+
+        stats = rec.Statistics(
+            message_count=self._message_count,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_time,
+            message_end_time=self._end_time,
+            channel_message_counts=self._channel_counts,
+        )
+        group(op.SCHEMA, self._schemas)
+        group(op.CHANNEL, self._channels)
+        group(op.STATISTICS, [stats])
+        group(op.CHUNK_INDEX, self._chunk_indexes)
+        group(op.ATTACHMENT_INDEX, [])
+        group(op.METADATA_INDEX, self._metadata_indexes)
+        offset_start = summary_start + sb.count
+        for o in offsets:
+            o.write(sb)
+        summary = sb.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", op.FOOTER, 20, summary_start, offset_start), crc)
+        self._stream.write(summary)
+        rec.Footer(
+            summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc
+        ).write(self._rb)
+        self._stream.write(self._rb.end())
+        self._stream.write(self._magic)
+
+
 class _Sink:
     """Owns the ``mcap`` writer; used by one thread at a time (the writer thread)."""
 
@@ -131,21 +364,9 @@ class _Sink:
         fsync: bool,
         step_batch: int,
     ) -> None:
-        w = mcap.writer
-        ctype = {
-            "none": w.CompressionType.NONE,
-            "lz4": w.CompressionType.LZ4,
-            "zstd": w.CompressionType.ZSTD,
-        }[compression]
         self._mcap = mcap
         self._stream = stream
-        self._w = w.Writer(
-            stream,
-            chunk_size=chunk_size,
-            compression=ctype,
-            enable_crcs=True,
-            enable_data_crcs=True,
-        )
+        self._w = _Mcap(mcap, stream, chunk_size=chunk_size, compression=compression)
         self._fd: int | None = None
         if fsync:
             try:
@@ -157,8 +378,9 @@ class _Sink:
         self._step_batch = step_batch
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._rows: list[list[Any]] = []
+        self._rows: list[Sequence[Any]] = []
         self._batches = 0
+        self._packer = msgpack.Packer(use_bin_type=True)
         self._dirty = False
         self.records = 0
         self.records_flushed = 0
@@ -185,12 +407,7 @@ class _Sink:
     def _channel(self, topic: str, schema: str) -> int:
         ch = self._channels.get(topic)
         if ch is None:
-            ch = self._w.register_channel(
-                topic=topic,
-                message_encoding=fmt.MESSAGE_ENCODING,
-                schema_id=self._schemas[schema],
-                metadata={},
-            )
+            ch = self._w.register_channel(topic, fmt.MESSAGE_ENCODING, self._schemas[schema])
             self._channels[topic] = ch
         return ch
 
@@ -216,14 +433,35 @@ class _Sink:
     def put(self, item: tuple[Any, ...]) -> None:
         kind = item[0]
         if kind == _MSG:
-            _, stream, seq, t, m, t_ns, wall, value = item
-            env: dict[str, Any] = {"id": f"{stream}#{seq}", "seq": seq, "t": t_ns, "tag": [t, m]}
-            if value is not None:
-                env["value"] = value
-            data = msgpack.packb(env, use_bin_type=True)
-            self._add("messages", stream, fmt.SCHEMA_MESSAGE, t, wall, seq & 0xFFFFFFFF, data)
+            self._message(*item[1:])
+        elif kind == _RAW:
+            _, convert, raw, values = item
+            try:
+                messages, row = convert(raw, values)
+            except Exception as e:
+                raise _RecordError(f"cannot convert a step record: {e}") from e
+            for m in messages:
+                self._message(*m)
+            self._row(row)
         elif kind == _STEP:
-            self._step(item[1])
+            rec = item[1]
+            t, m = rec.tag
+            self._row(
+                [
+                    rec.flow,
+                    rec.tick,
+                    [t, m],
+                    rec.consumed,
+                    rec.outputs,
+                    rec.output_hashes,
+                    rec.skipped,
+                    rec.late,
+                    rec.wall_start,
+                    rec.wall_end,
+                    rec.events,
+                    rec.detail,
+                ]
+            )
         elif kind in (_FAULT, _DROP):
             _, rec, log_time, wall = item
             try:
@@ -238,28 +476,38 @@ class _Sink:
             _, data, log_time, wall = item
             self._add("stats", fmt.TOPIC_STATS, fmt.SCHEMA_STATS, log_time, wall, 0, data)
 
-    def _step(self, rec: StepRecord) -> None:
-        t, m = rec.tag
-        row = [
-            rec.flow,
-            rec.tick,
-            [t, m],
-            rec.consumed,
-            rec.outputs,
-            rec.output_hashes,
-            rec.skipped,
-            rec.late,
-            rec.wall_start,
-            rec.wall_end,
-            rec.events,
-            rec.detail,
-        ]
+    def _message(
+        self, stream: str, seq: int, key: int, t_ns: int, wall: int, value: bytes | None
+    ) -> None:
+        t = key >> MICRO_BITS
+        env: dict[str, Any] = {
+            "id": f"{stream}#{seq}",
+            "seq": seq,
+            "t": t_ns,
+            "tag": (t, key & MICRO_MAX),
+        }
+        if value is not None:
+            env["value"] = value
+        data = self._packer.pack(env)
+        ch = self._channels.get(stream)
+        if ch is None:
+            ch = self._channel(stream, fmt.SCHEMA_MESSAGE)
+        self._w.add_message(ch, t, data, wall, seq & 0xFFFFFFFF)
+        self.payload_bytes += len(data)
+        self.records += 1
+        self.counts["messages"] += 1
+        self._dirty = True
+
+    def _row(self, row: Sequence[Any]) -> None:
+        """One step record as a row in ``StepRecord.FIELDS`` order (tag ``[t, m]``)."""
         if self._step_batch == 1:
             try:
                 data = _pack(dict(zip(StepRecord.FIELDS, row, strict=True)))
             except Exception as e:
-                raise _RecordError(f"cannot serialize {rec!r}: {e}") from e
-            self._add("steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEP, t, rec.wall_start, 0, data)
+                raise _RecordError(
+                    f"cannot serialize the step record of flow {row[0]!r} tick {row[1]}: {e}"
+                ) from e
+            self._add("steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEP, row[2][0], row[8], 0, data)
             return
         self._rows.append(row)
         if len(self._rows) >= self._step_batch:
@@ -312,7 +560,25 @@ class _Sink:
         self.file_bytes = self._stream.tell()
 
 
-def _packable(row: list[Any]) -> bool:
+def _values_size(values: tuple[bytes | None, ...]) -> int:
+    size = 0
+    for v in values:
+        if v is not None:
+            size += len(v)
+    return size
+
+
+def _size(item: Any) -> int:
+    """Bytes of message values in a queue item (what ``max_pending_bytes`` counts)."""
+    kind = item[0]
+    if kind == _MSG:
+        return len(item[6]) if item[6] is not None else 0
+    if kind == _RAW and item[3]:
+        return _values_size(item[3])
+    return 0
+
+
+def _packable(row: Sequence[Any]) -> bool:
     try:
         _pack(row)
     except Exception:
@@ -337,7 +603,8 @@ class _Core:
         self.flush_interval = flush_interval
         self.max_pending = max_pending_bytes
         # Re-entrant: in foreground mode process() runs under the lock and may call fail().
-        self.cond = threading.Condition(threading.RLock())
+        self.lock = threading.RLock()
+        self.cond = threading.Condition(self.lock)
         # Producers append without waking the writer; it drains every _DRAIN seconds
         # (waking per record costs ~50 us of GIL hand-offs, measured), and at once for
         # flush requests, close() and backpressure.
@@ -379,25 +646,27 @@ class _Core:
                 self.check()
             return
         # Under the lock, so nothing is appended after close() has taken the queue.
+        if size < _BIG or self.max_pending is None:
+            with self.lock:  # the condition's lock, without the Condition's Python wrapper
+                self.check()
+                self.q.append(item)
+            return
         with self.cond:
-            if size >= _BIG and self.max_pending is not None:
-                while (
-                    self.pending > 0
-                    and self.pending + size > self.max_pending
-                    and self.error is None
-                    and not self.closed
-                ):
-                    self.backpressure_waits += 1
-                    self.waiters += 1
-                    self.wake.set()
-                    self.cond.wait()
-                    self.waiters -= 1
-                self.check()
-                self.pending += size
-                if self.pending * 2 > self.max_pending:
-                    self.wake.set()
-            else:
-                self.check()
+            while (
+                self.pending > 0
+                and self.pending + size > self.max_pending
+                and self.error is None
+                and not self.closed
+            ):
+                self.backpressure_waits += 1
+                self.waiters += 1
+                self.wake.set()
+                self.cond.wait()
+                self.waiters -= 1
+            self.check()
+            self.pending += size
+            if self.pending * 2 > self.max_pending:
+                self.wake.set()
             self.q.append(item)
 
     def flush(self) -> None:
@@ -471,7 +740,7 @@ class _Core:
             self.fail(e, io=True)
 
     def _release(self, item: Any) -> None:
-        size = len(item[7]) if item[0] == _MSG and item[7] is not None else 0
+        size = _size(item)
         if size >= _BIG and self.max_pending is not None:
             with self.cond:
                 self.pending -= size
@@ -692,9 +961,29 @@ class LogWriter:
             else:
                 value = encoded if type(encoded) is bytes else bytes(encoded)
         core.submit(
-            (_MSG, stream, msg.seq, t, key & MICRO_MAX, msg.t_ns, wall_ns, value),
+            (_MSG, stream, msg.seq, key, msg.t_ns, wall_ns, value),
             len(value) if value is not None else 0,
         )
+
+    def step_raw(
+        self,
+        convert: Callable[[Any, Any], tuple[Sequence[RawMessage], Sequence[Any]]],
+        raw: Any,
+        values: tuple[bytes | None, ...] | None = None,
+    ) -> None:
+        """Log one step record, and the messages it output, from the caller's own layout.
+
+        ``convert(raw, values)`` runs on the writer thread and returns ``(messages,
+        row)``: the messages to log first, as ``(stream, seq, tag key, t_ns, wall_ns,
+        value)`` tuples (``value``: codec bytes, or None for the ID only), and the record
+        as a row in ``StepRecord.FIELDS`` order with the tag as ``[t_ns, m]``. ``values``
+        are the messages' codec bytes, encoded by the caller in its thread (they count
+        against ``max_pending_bytes``). ``raw`` must not change after the call. The sim
+        backend logs this way: no ``StepRecord`` or ``Message`` per step, and each value
+        encoded once for its hash and the log. A failing ``convert`` is reported like an
+        unserializable step record.
+        """
+        self._core.submit((_RAW, convert, raw, values), _values_size(values) if values else 0)
 
     def step(self, rec: StepRecord) -> None:
         """Log one step record on ``/retriever/steps`` (log time = its tag time)."""
