@@ -2,11 +2,13 @@
 
     python benchmarks/bench_sim.py [--seconds 20] [--repeat 5]
 
-Both run the same 6-flow multi-rate graph (2 inputs per flow, cheap steps) in the same
+All run the same 6-flow multi-rate graph (2 inputs per flow, cheap steps) in the same
 process, interleaved, and the best of ``--repeat`` runs is reported. The baseline is
 the simplest correct-looking dispatcher one would write: a heap of (time, flow), the
-newest value of each input, one tuple step record per step. Target: sim >= 0.5x
-baseline steps/s with full step records in memory.
+newest value of each input, one tuple step record per step. Targets: sim >= 0.5x
+baseline steps/s with full step records in memory, and >= 0.25x while writing an MCAP
+log (``log="run.mcap"`` in a temporary directory; the timing includes closing the log,
+and the log writer's thread shares the CPU with the run).
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from __future__ import annotations
 import argparse
 import gc
 import heapq
+import os
+import tempfile
 import time
 from typing import Any
 
@@ -75,25 +79,40 @@ def sim(seconds: float) -> tuple[int, float]:
     return len(list(res.steps())), dt
 
 
+def sim_log(seconds: float) -> tuple[int, float]:
+    pipe = build()
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        res = pipe.run(until=seconds, log=os.path.join(d, "run.mcap"))
+        dt = time.perf_counter() - t0
+    return len(list(res.steps())), dt
+
+
+RUNS = (("baseline", baseline), ("sim", sim), ("sim+mcap", sim_log))
+TARGETS = {"sim": 0.5, "sim+mcap": 0.25}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="sim time per run")
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
-    best: dict[str, float] = {"baseline": 0.0, "sim": 0.0}
+    best = dict.fromkeys((name for name, _ in RUNS), 0.0)
     steps: dict[str, int] = {}
     for _ in range(args.repeat):
-        for name, fn in (("baseline", baseline), ("sim", sim)):
+        for name, fn in RUNS:
             gc.collect()
             n, dt = fn(args.seconds)
             steps[name] = n
             best[name] = max(best[name], n / dt)
-    ratio = best["sim"] / best["baseline"]
     print(f"graph: 6 flows at {RATES} Hz, 2 Latest inputs each, {args.seconds:g} s sim time")
     print(f"{'':10} {'steps':>8} {'steps/s':>12} {'us/step':>8}")
-    for name in ("baseline", "sim"):
+    for name, _ in RUNS:
         print(f"{name:10} {steps[name]:>8} {best[name]:>12,.0f} {1e6 / best[name]:>8.2f}")
-    print(f"sim / baseline = {ratio:.2f}x  (target >= 0.5x)  {'PASS' if ratio >= 0.5 else 'FAIL'}")
+    for name, target in TARGETS.items():
+        ratio = best[name] / best["baseline"]
+        verdict = "PASS" if ratio >= target else "FAIL"
+        print(f"{name} / baseline = {ratio:.2f}x  (target >= {target}x)  {verdict}")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import heapq
 import math
 from collections.abc import Callable
 from fractions import Fraction
+from hashlib import blake2b
 from operator import attrgetter
 from typing import Any
 
@@ -33,7 +34,17 @@ from ._flow import Flow
 from ._ir import GraphIR
 from ._osclock import wall_ns as time_ns
 from ._pipeline import Pipeline
-from ._records import MICRO_BITS, MICRO_MAX, Drop, Fault, Message, StepRecord, key_tag, tag_key
+from ._records import (
+    MICRO_BITS,
+    MICRO_MAX,
+    Drop,
+    Fault,
+    Message,
+    RawMessage,
+    StepRecord,
+    key_tag,
+    tag_key,
+)
 from ._result import RunResult
 from ._runtime import StepContext, call_step, seed_flow
 from ._safety import SafetySupervisor
@@ -363,10 +374,7 @@ class SimRunner:
             rt.ctx = StepContext(rt.flow, list(rt.port_names))
             rt.inputs_cls = rt.ctx.inputs_cls
             rt.plain = (
-                all(p.plain_latest for p in rt.ports)
-                and not rt.ctx.multi
-                and self.writer is None
-                and not self.arrival
+                all(p.plain_latest for p in rt.ports) and not rt.ctx.multi and not self.arrival
             )
             # Rate ticks are at microstep 0, so their outputs at m = 1 cannot overflow.
             rt.zero_latency = (
@@ -423,9 +431,12 @@ class SimRunner:
         pop, push = heapq.heappop, heapq.heappush
         self._start_wall = time_ns()
         for rt in self.rt_list:
-            rt.fast = (
-                make_plain_step(rt, self, time_ns, _LazyMeta) if rt.plain else self._generic(rt)
-            )
+            if not rt.plain:
+                rt.fast = self._generic(rt)
+            elif self.writer is None:
+                rt.fast = make_plain_step(rt, self, time_ns, _LazyMeta)
+            else:
+                rt.fast = self._logged(make_plain_step(rt, self, time_ns, _LazyMeta))
         if self.arrival:
             self._run_collecting()
             return self._result()
@@ -750,9 +761,6 @@ class SimRunner:
                 out_rec = pairs[0][1] if rt.out_stream is not None else tuple(pairs)
             for ev in events:
                 self._push_event(out_key, ev)
-            if self.writer is not None:
-                for s, i in pairs:
-                    self.writer.message(s.message(i), time_ns(), full=rt.log_full)
         rec = (
             rt.index,
             prep.tick,
@@ -767,7 +775,7 @@ class SimRunner:
         )
         self.raw.append(rec)
         if self.writer is not None:
-            self._write_step(rec)
+            self._log_step(rec)
 
     def _skip(
         self,
@@ -794,7 +802,7 @@ class SimRunner:
         )
         self.raw.append(rec)
         if self.writer is not None:
-            self._write_step(rec)
+            self._log_step(rec)
 
     def _drop(self, port: Port, stream: Stream, key: int, gone: range) -> None:
         d = Drop(port.where, key_tag(key), len(gone), port.policy.overflow, tuple(stream.ids(gone)))
@@ -809,10 +817,94 @@ class SimRunner:
             for ring in rings:
                 ring.write(i, stream.keys[i], stream.ts[i], data)
 
-    def _write_step(self, rec: tuple[Any, ...]) -> None:
+    # -- logging (DESIGN.md §7) -------------------------------------------------------
+    # The writer gets each raw record as it is appended and turns it into a log row on
+    # its own thread (_log_row): no StepRecord or Message objects per step. Each output
+    # value is encoded once, here, for the log and for its hash.
+
+    def _logged(self, step: Callable[[int, int], None]) -> Callable[[int, int], None]:
+        """``step`` (a generated plain step, which knows no writer) logging its record.
+        A plain step appends exactly one record per call; skipped and failed ones go
+        through :meth:`_skip`, which logs them itself."""
+        raw, log = self.raw, self._log_step
+
+        def logged(key: int, t_ns: int) -> None:
+            step(key, t_ns)
+            rec = raw[-1]
+            if rec[R_SKIP] is None:
+                log(rec)
+
+        return logged
+
+    def _wall_start(self) -> int:
+        """Wall start of the record just appended: the end of the one before it."""
+        raw = self.raw
+        return raw[-2][R_W1] if len(raw) > 1 else self._start_wall
+
+    def _log_step(self, rec: tuple[Any, ...]) -> None:
+        """Log the record just appended and the messages it output."""
         assert self.writer is not None
-        prev = self.raw[-2][R_W1] if len(self.raw) > 1 else self._start_wall
-        self.writer.step(self.trace().record(rec, prev))
+        outs = rec[R_OUTS]
+        values: tuple[bytes | None, ...] = ()
+        if outs is not None:
+            rt = self.rt_list[rec[R_FLOW]]
+            if type(outs) is int:
+                assert rt.out_stream is not None
+                values = (_encode(rt, rt.out_stream, outs),)
+            else:
+                values = tuple(_encode(rt, s, i) for s, i in outs)
+        self.writer.step_raw(self._log_row, (rec, self._wall_start()), values)
+
+    def _write_step(self, rec: tuple[Any, ...]) -> None:
+        """Log the record just appended, not its messages (the caller logged them)."""
+        assert self.writer is not None
+        self.writer.step_raw(self._log_row, (rec, self._wall_start()))
+
+    def _log_row(
+        self, raw: tuple[tuple[Any, ...], int], values: tuple[bytes | None, ...] | None
+    ) -> tuple[list[RawMessage], tuple[Any, ...]]:
+        """The writer thread's half of :meth:`_log_step` (``values`` None: of
+        :meth:`_write_step`): the messages to log and the record as a log row, in the
+        layout of :meth:`SimTrace.record`. Reads only what never changes once appended."""
+        r, wall_start = raw
+        rt = self.rt_list[r[R_FLOW]]
+        key, outs, w1 = r[R_KEY], r[R_OUTS], r[R_W1]
+        messages: list[RawMessage] = []
+        ids: list[str] = []
+        hashes: list[str] = []
+        if outs is not None:
+            pairs = ((rt.out_stream, outs),) if type(outs) is int else outs
+            full = rt.log_full
+            for k, (s, i) in enumerate(pairs):
+                value = s.values[i]
+                ids.append(s.id(i))
+                if values is None:
+                    hashes.append(hash_value(value))
+                    continue
+                data = values[k]
+                hashes.append(_hash(value, data))
+                messages.append((s.name, i, s.keys[i], s.ts[i], w1, data if full else None))
+        consumed: dict[str, list[str]] = {}
+        for name, stream, sel in zip(rt.port_names, rt.in_streams, r[R_SELS], strict=True):
+            if type(sel) is int and stream.msg_ids is None:  # the common case, inlined
+                consumed[name] = [f"{stream.prefix}{sel}"]
+            else:
+                consumed[name] = stream.ids(sel)
+        row = (
+            rt.name,
+            r[R_TICK],
+            (key >> MICRO_BITS, key & MICRO_MAX),
+            consumed,
+            ids,
+            hashes,
+            r[R_SKIP],
+            r[R_LATE] or (),
+            wall_start,
+            w1,
+            r[R_EVENTS] or (),
+            r[R_DETAIL],
+        )
+        return messages, row
 
     def trace(self) -> SimTrace:
         return SimTrace(self.rt_list, self.raw, self.streams, self._start_wall)
@@ -831,6 +923,26 @@ class SimRunner:
             faults=sorted(self.supervisor.faults, key=lambda f: (f.tag, f.source)),
             drops=self.drops,
         )
+
+
+def _encode(rt: FlowRT, stream: Stream, i: int) -> bytes | None:
+    """The codec bytes of output ``i`` of ``stream`` for the log and its hash; None for
+    an array logged as its ID only (an array's hash does not need its encoding)."""
+    value = stream.values[i]
+    if not rt.log_full and isinstance(value, np.ndarray | np.generic):
+        return None
+    try:
+        return encode(value)
+    except TypeError as e:
+        raise TypeError(f"cannot log {stream.id(i)}: {e}") from e
+
+
+def _hash(value: Any, data: bytes | None) -> str:
+    """``hash_value(value)``, from ``data`` (its codec bytes) when that is how it hashes:
+    numpy values hash from their raw bytes, everything else from its encoding."""
+    if data is None or isinstance(value, np.ndarray | np.generic):
+        return hash_value(value)
+    return blake2b(data, digest_size=8).hexdigest()
 
 
 def open_log(
