@@ -19,8 +19,9 @@ in logging longer than ``flush_interval`` leaves the last records unflushed unti
 next call or ``close()``.
 
 Ownership: message values and stats dicts are serialized during the call (a snapshot;
-mutate them afterwards at will). ``StepRecord``, ``Fault`` and ``Drop`` objects are
-handed over and serialized on the writer thread: do not mutate them after logging.
+mutate them afterwards at will). ``StepRecord``, ``Fault`` and ``Drop`` objects (and the
+``raw`` of :meth:`LogWriter.step_raw`) are handed over and serialized on the writer
+thread: do not mutate them after logging.
 """
 
 from __future__ import annotations
