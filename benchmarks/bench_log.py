@@ -176,8 +176,9 @@ def bench_program(seconds: float, tmp: str, compression: str) -> str:
     opened = t_opened - t_open
     lines += [
         f"replay: open {opened:.3f} s ({size / 1e6 / opened:.0f} MB/s, every chunk checked), "
-        f"re-execute policy + controller ({rep.steps} steps, {rep.summary()}) "
-        f"{best:.3f} s = {seconds / best:.0f}x real time (target >= 50x); "
+        f"re-execute policy + controller ({rep.summary()}) "
+        f"{best:.3f} s = {seconds / best:.0f}x real time (target >= 50x), "
+        f"{best / rep.executed * 1e6:.1f} us per step; "
         f"open + re-execute {seconds / (opened + best):.1f}x",
     ]
     return "\n".join(lines)

@@ -7,6 +7,14 @@ re-executed ones — through the same sync-policy code the backends use, calls t
 in virtual time (same ``now``, ``tick`` and seeded ``rng``) and compares output IDs,
 output hashes and emitted events. Skipped records are not re-decided: replay feeds
 what was consumed, so a live run with late inputs replays exactly too. DESIGN.md §7.
+
+Speed (DESIGN.md §9: >= 50x real time when the flows are cheap): records come from a
+log as raw rows (``LogReader._step_rows``), not StepRecord objects; each re-executed
+flow has one ``_FlowReplay``; and a port whose record lists the same IDs as at its
+previous step (a 1 kHz controller reading a 200 Hz state) reuses those messages, and a
+plain ``Latest`` port their value, so a message is looked up and decoded once, not
+once per step. Every step is still fed its record's messages and every output hashed
+and compared. ``benchmarks/bench_log.py`` measures it.
 """
 
 from __future__ import annotations
@@ -88,8 +96,8 @@ class _Trace:
 
     Messages are looked up one by one: from a log through its lazy ``message_index()``
     (a value is read and decoded only when a replayed step consumes it), with a small
-    cache because a ``Latest`` input is consumed by many consecutive steps. As in the
-    run that recorded them, array values handed to steps are read-only.
+    cache because one message is often consumed by several flows. As in the run that
+    recorded them, array values handed to steps are read-only.
     """
 
     _CACHE = 32
