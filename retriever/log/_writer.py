@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import collections
 import importlib.metadata
-import itertools
 import json
 import math
 import os
 import platform
 import stat
-import struct
 import sys
 import threading
 import time
@@ -122,236 +120,6 @@ def _resolve_compression(name: str) -> str:
     return "none"
 
 
-_MSG_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel, seq, times
-_MSG_HEAD_LEN = _MSG_HEAD.size - 9  # the fixed fields counted in the record length
-
-
-class _Mcap:
-    """The MCAP writer of a log: the bytes ``mcap.writer.Writer`` writes (chunked, every
-    index, statistics, summary offsets and CRCs), with a lean Message path.
-
-    mcap-python spends ~5 µs of Python per message (a dataclass, a dozen stream writes
-    and seeks); a sim run logs one message per step, so here a Message record is one
-    ``struct.pack`` into a list of chunk pieces and its index entry is packed per chunk.
-    The other records are rare and written with ``mcap.records``.
-    ``tests/log/test_writer_mcap.py`` checks the output against ``mcap.writer.Writer``
-    byte for byte.
-    """
-
-    def __init__(self, mcap: Any, stream: IO[bytes], *, chunk_size: int, compression: str) -> None:
-        self._rec = mcap.records
-        self._opcode = mcap.opcode.Opcode
-        self._magic: bytes = mcap.writer.MCAP0_MAGIC
-        self._stream = stream
-        self._chunk_size = chunk_size
-        self._compression = "" if compression == "none" else compression
-        self._compress: Callable[[bytes], bytes] | None = None
-        if compression == "lz4":
-            import lz4.frame
-
-            self._compress = lz4.frame.compress
-        elif compression == "zstd":
-            import zstandard
-
-            self._compress = zstandard.compress
-        self._rb = mcap.data_stream.RecordBuilder()
-        self._crc = 0  # of the data section
-        self._schemas: list[Any] = []
-        self._channels: list[Any] = []
-        self._metadata_indexes: list[Any] = []
-        self._chunk_indexes: list[Any] = []
-        # the open chunk: its pieces, their length, and per channel [(log time, offset)]
-        self._parts: list[bytes] = []
-        self._size = 0
-        self._index: dict[int, list[tuple[int, int]]] = {}
-        self._messages = 0  # in the open chunk
-        self._message_count = 0
-        self._channel_counts: dict[int, int] = {}
-        self._start_time = 0
-        self._end_time = 0
-
-    def _write(self, data: bytes) -> None:
-        self._crc = zlib.crc32(data, self._crc)
-        self._stream.write(data)
-
-    def _flush_rb(self) -> None:
-        self._write(self._rb.end())
-
-    def start(self, profile: str, library: str) -> None:
-        self._stream.write(self._magic)
-        self._crc = zlib.crc32(self._magic)
-        self._rec.Header(profile, library).write(self._rb)
-        self._flush_rb()
-
-    def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        offset = self._stream.tell()
-        self._rec.Metadata(name=name, metadata=data).write(self._rb)
-        self._metadata_indexes.append(
-            self._rec.MetadataIndex(offset=offset, length=self._rb.count, name=name)
-        )
-        self._flush_rb()
-
-    def _chunk_record(self, record: Any) -> None:
-        rb = self._rb
-        record.write(rb)
-        data = rb.end()
-        self._parts.append(data)
-        self._size += len(data)
-        if self._size > self._chunk_size:
-            self._finish_chunk()
-
-    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
-        schema = self._rec.Schema(
-            id=len(self._schemas) + 1, data=data, encoding=encoding, name=name
-        )
-        self._schemas.append(schema)
-        self._chunk_record(schema)
-        return int(schema.id)
-
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
-        channel = self._rec.Channel(
-            id=len(self._channels) + 1,
-            topic=topic,
-            message_encoding=message_encoding,
-            schema_id=schema_id,
-            metadata={},
-        )
-        self._channels.append(channel)
-        self._chunk_record(channel)
-        return int(channel.id)
-
-    def add_message(
-        self, channel: int, log_time: int, data: bytes, publish_time: int, sequence: int
-    ) -> None:
-        n = len(data)
-        head = _MSG_HEAD.pack(0x05, _MSG_HEAD_LEN + n, channel, sequence, log_time, publish_time)
-        index = self._index.get(channel)
-        if index is None:
-            index = self._index[channel] = []
-        index.append((log_time, self._size))
-        self._parts += (head, data)
-        self._size += _MSG_HEAD.size + n
-        self._messages += 1
-        if self._size > self._chunk_size:
-            self._finish_chunk()
-
-    def _finish_chunk(self) -> None:
-        if not self._messages:
-            return  # schemas and channels wait for the chunk of the next message
-        rec, index = self._rec, self._index
-        data = b"".join(self._parts)
-        start = min(min(entries)[0] for entries in index.values())
-        end = max(max(entries)[0] for entries in index.values())
-        if self._message_count == 0:
-            self._start_time = start
-        self._start_time = min(self._start_time, start)
-        self._end_time = max(self._end_time, end)
-        counts = self._channel_counts
-        for ch, entries in index.items():
-            counts[ch] = counts.get(ch, 0) + len(entries)
-        self._message_count += self._messages
-        packed = data if self._compress is None else self._compress(data)
-        chunk = rec.Chunk(
-            compression=self._compression,
-            data=packed,
-            message_start_time=start,
-            message_end_time=end,
-            uncompressed_crc=zlib.crc32(data),
-            uncompressed_size=len(data),
-        )
-        chunk_start = self._stream.tell()
-        chunk.write(self._rb)
-        chunk_length = self._rb.count
-        self._flush_rb()
-        offsets: dict[int, int] = {}
-        pos = chunk_start + chunk_length
-        pieces = []
-        for ch, entries in index.items():
-            offsets[ch] = pos
-            n = len(entries)
-            pieces.append(
-                struct.pack(
-                    f"<BQHI{2 * n}Q",
-                    self._opcode.MESSAGE_INDEX,
-                    6 + 16 * n,
-                    ch,
-                    16 * n,
-                    *itertools.chain.from_iterable(entries),
-                )
-            )
-            pos += 15 + 16 * n
-        indexes = b"".join(pieces)
-        self._write(indexes)
-        self._chunk_indexes.append(
-            rec.ChunkIndex(
-                message_start_time=start,
-                message_end_time=end,
-                chunk_start_offset=chunk_start,
-                chunk_length=chunk_length,
-                message_index_offsets=offsets,
-                message_index_length=len(indexes),
-                compression=self._compression,
-                compressed_size=len(packed),
-                uncompressed_size=len(data),
-            )
-        )
-        self._parts = []
-        self._size = 0
-        self._index = {}
-        self._messages = 0
-
-    def flush(self) -> None:
-        """Close the open chunk (if it holds a message) and flush the stream."""
-        self._finish_chunk()
-        self._stream.flush()
-
-    def finish(self) -> None:
-        """The summary section and the footer (the stream stays open)."""
-        rec, op = self._rec, self._opcode
-        self._finish_chunk()
-        rec.DataEnd(self._crc).write(self._rb)
-        self._flush_rb()
-        summary_start = self._stream.tell()
-        sb = self._rb
-        offsets = []
-
-        def group(opcode: int, records: list[Any]) -> None:
-            begin = sb.count
-            for r in records:
-                r.write(sb)
-            offsets.append(rec.SummaryOffset(opcode, summary_start + begin, sb.count - begin))
-
-        stats = rec.Statistics(
-            message_count=self._message_count,
-            schema_count=len(self._schemas),
-            channel_count=len(self._channels),
-            attachment_count=0,
-            metadata_count=len(self._metadata_indexes),
-            chunk_count=len(self._chunk_indexes),
-            message_start_time=self._start_time,
-            message_end_time=self._end_time,
-            channel_message_counts=self._channel_counts,
-        )
-        group(op.SCHEMA, self._schemas)
-        group(op.CHANNEL, self._channels)
-        group(op.STATISTICS, [stats])
-        group(op.CHUNK_INDEX, self._chunk_indexes)
-        group(op.ATTACHMENT_INDEX, [])
-        group(op.METADATA_INDEX, self._metadata_indexes)
-        offset_start = summary_start + sb.count
-        for o in offsets:
-            o.write(sb)
-        summary = sb.end()
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", op.FOOTER, 20, summary_start, offset_start), crc)
-        self._stream.write(summary)
-        rec.Footer(
-            summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc
-        ).write(self._rb)
-        self._stream.write(self._rb.end())
-        self._stream.write(self._magic)
-
-
 class _Sink:
     """Owns the ``mcap`` writer; used by one thread at a time (the writer thread)."""
 
@@ -365,9 +133,21 @@ class _Sink:
         fsync: bool,
         step_batch: int,
     ) -> None:
+        w = mcap.writer
+        ctype = {
+            "none": w.CompressionType.NONE,
+            "lz4": w.CompressionType.LZ4,
+            "zstd": w.CompressionType.ZSTD,
+        }[compression]
         self._mcap = mcap
         self._stream = stream
-        self._w = _Mcap(mcap, stream, chunk_size=chunk_size, compression=compression)
+        self._w = w.Writer(
+            stream,
+            chunk_size=chunk_size,
+            compression=ctype,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
         self._fd: int | None = None
         if fsync:
             try:
@@ -493,7 +273,7 @@ class _Sink:
         ch = self._channels.get(stream)
         if ch is None:
             ch = self._channel(stream, fmt.SCHEMA_MESSAGE)
-        self._w.add_message(ch, t, data, wall, seq & 0xFFFFFFFF)
+        self._w.add_message(ch, log_time=t, data=data, publish_time=wall, sequence=seq & 0xFFFFFFFF)
         self.payload_bytes += len(data)
         self.records += 1
         self.counts["messages"] += 1
