@@ -944,11 +944,12 @@ _STEP_FIELDS = list(StepRecord.FIELDS)
 
 def _exact_row(row: Any) -> bool:
     """Whether ``row`` has the types the writer gives a record's fields (the flow and
-    the tag were checked at :func:`open`)."""
+    the tag's values are checked apart)."""
     return (
         type(row) is list
         and len(row) == 12
         and type(row[1]) is int
+        and type(row[2]) in (list, tuple)
         and type(row[3]) is dict
         and type(row[4]) is list
         and type(row[5]) is list
