@@ -1,6 +1,6 @@
 """Live (trio backend) benchmarks, DESIGN.md §9:
 
-    python benchmarks/bench_live.py [--png live_latency.png] [--cycles 15000]
+    python benchmarks/bench_live.py [--part all|edge|rt] [--png live_latency.png] [--cycles 15000]
 
 1. Edge latency, producer publish -> consumer step start, zero-copy payloads 8 B ... 64 MB,
    against a raw trio memory channel handoff of the same payload, in the same run.
@@ -8,7 +8,8 @@
 2. A realtime controller at 1 kHz: p50/p99/max lateness and missed periods, idle vs.
    while a canonical-like graph runs with a 20 ms pure-Python policy step, thread mode
    vs process mode side by side.
-   Target: p99 <= 50 us, 0 missed.
+   Target: p99 <= 50 us, 0 missed. A "floor" row runs a bare Python SCHED_FIFO loop
+   with the same sleep + spin, no retriever code: what the machine itself can do.
 
 Benchmark flows read the OS clock to measure; that is what a benchmark is for (flows in
 programs must not).
@@ -145,6 +146,46 @@ def controller_lateness(mode: str, loaded: bool, cycles: int) -> tuple[np.ndarra
     return lat, missed
 
 
+_FLOOR = """
+import gc, os, sys, time
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(11))
+except OSError:
+    pass
+gc.freeze()
+n, spin = int(sys.argv[1]), int(sys.argv[2])
+mono = time.monotonic_ns
+t0 = mono() + 10_000_000
+lat = []
+for k in range(n):
+    d = t0 + k * 1_000_000
+    while (left := d - mono() - spin) > 0:
+        time.sleep(left / 1e9)
+    while mono() < d:
+        pass
+    lat.append(mono() - d)
+    sum(range(200))
+sys.stdout.write(" ".join(map(str, lat)))
+"""
+
+
+def floor_lateness(cycles: int, spin_us: int) -> tuple[np.ndarray, int]:
+    """The machine's own floor: a bare Python SCHED_FIFO loop in a process of its own,
+    sleeping to absolute 1 ms deadlines with the same spin as process mode (no
+    retriever code at all)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _FLOOR, str(cycles), str(spin_us * 1000)],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    lat = np.array([int(x) for x in out.split()]) / 1e3
+    return lat, int(np.sum(lat > 1000))
+
+
 def fmt_size(n: int) -> str:
     for unit, f in (("MB", 1 << 20), ("KB", 1 << 10)):
         if n >= f:
@@ -157,8 +198,15 @@ def main() -> None:
     ap.add_argument("--png", default="live_latency.png")
     ap.add_argument("--samples", type=int, default=300, help="messages per payload size")
     ap.add_argument("--cycles", type=int, default=15000, help="controller cycles per case")
+    ap.add_argument("--part", choices=("all", "edge", "rt"), default="all")
     args = ap.parse_args()
+    if args.part in ("all", "edge"):
+        edge_part(args)
+    if args.part in ("all", "rt"):
+        rt_part(args)
 
+
+def edge_part(args: argparse.Namespace) -> None:
     print("1. edge latency, publish -> consumer step start (us)")
     print(f"{'payload':>8} {'chan p50':>9} {'edge p50':>9} {'edge p99':>9} {'ratio':>6}")
     rows = []
@@ -174,15 +222,6 @@ def main() -> None:
         f"64 MB / 8 B edge p50 = {flat:.2f} (target <= 1.2); "
         f"worst ratio to channel = {max(e / c for _, c, e in rows):.2f} (target <= 1.5)"
     )
-
-    print(f"\n2. realtime controller at 1 kHz, {args.cycles} cycles: step-start lateness (us)")
-    print(f"{'mode':>8} {'case':>22} {'p50':>8} {'p99':>8} {'max':>9} {'missed':>7}")
-    for mode in ("thread", "process"):
-        for loaded in (False, True):
-            lat, missed = controller_lateness(mode, loaded, args.cycles)
-            name = "canonical + 20 ms step" if loaded else "idle"
-            p50, p99, mx = np.percentile(lat, [50, 99, 100])
-            print(f"{mode:>8} {name:>22} {p50:>8.1f} {p99:>8.1f} {mx:>9.1f} {missed:>7}")
 
     import matplotlib
 
@@ -201,7 +240,31 @@ def main() -> None:
     ax.legend()
     fig.tight_layout()
     fig.savefig(args.png, dpi=120)
-    print(f"\nwrote {args.png}")
+    print(f"wrote {args.png}")
+
+
+def rt_part(args: argparse.Namespace) -> None:
+    print(f"\n2. realtime controller at 1 kHz, {args.cycles} cycles: step-start lateness (us)")
+    print(f"{'mode':>8} {'case':>22} {'p50':>8} {'p99':>8} {'max':>9} {'missed':>7}")
+    from retriever._rtproc import DEFAULT_SPIN_US
+
+    cases: list[tuple[str, str, Any]] = [
+        ("floor", "bare FIFO loop", lambda: floor_lateness(args.cycles, DEFAULT_SPIN_US))
+    ]
+    for mode in ("thread", "process"):
+        for loaded in (False, True):
+            name = "canonical + 20 ms step" if loaded else "idle"
+            cases.append(
+                (mode, name, lambda m=mode, ld=loaded: controller_lateness(m, ld, args.cycles))
+            )
+    for mode, name, run in cases:
+        lat, missed = run()
+        p50, p99, mx = np.percentile(lat, [50, 99, 100])
+        print(f"{mode:>8} {name:>22} {p50:>8.1f} {p99:>8.1f} {mx:>9.1f} {missed:>7}")
+    print(
+        "floor: no retriever code, the same sleep + spin as process mode — the periods this "
+        "machine itself misses"
+    )
 
 
 if __name__ == "__main__":

@@ -22,11 +22,19 @@ def monotonic_ns() -> int:
     return time.monotonic_ns()
 
 
-def sleep_until_ns(deadline_ns: int) -> None:
+def sleep_until_ns(deadline_ns: int, spin_ns: int = 0) -> None:
     """Sleep (this thread) until ``monotonic_ns() >= deadline_ns`` — an absolute
-    deadline, so periodic loops never drift."""
+    deadline, so periodic loops never drift.
+
+    ``spin_ns > 0`` sleeps only until ``spin_ns`` before the deadline and busy-waits the
+    rest: the kernel's wake-up latency (tens of µs on a VM) is paid before the deadline
+    instead of after it. For a process of its own only — a spinning thread holds the GIL.
+    """
+    mono = time.monotonic_ns
     while True:
-        left = deadline_ns - time.monotonic_ns()
+        left = deadline_ns - mono() - spin_ns
         if left <= 0:
-            return
+            break
         time.sleep(left / 1e9)
+    while mono() < deadline_ns:
+        pass

@@ -32,6 +32,7 @@ Memory ordering: the seqlock relies on x86-64 store/load ordering (TSO).
 from __future__ import annotations
 
 import contextlib
+import gc
 import mmap
 import os
 import signal
@@ -57,6 +58,8 @@ SLOTS = 4
 _HDR = struct.Struct("<QqqqQ")  # seq (odd while writing), key, t_ns, index, length
 _SEQ = struct.Struct("<Q")
 DEFAULT_SLOT_BYTES = 1 << 20
+#: Busy-wait this long before each deadline (``spin_us`` on the flow overrides).
+DEFAULT_SPIN_US = 300
 
 
 class SlotRing:
@@ -181,6 +184,14 @@ class ProcessFlow:
                     "producers with a fixed latency"
                 )
         cap = int(getattr(rt.flow, "slot_bytes", DEFAULT_SLOT_BYTES))
+        # The spin: the child sleeps until ``spin_us`` before each deadline and
+        # busy-waits the rest, so the kernel's wake-up latency (~50-400 µs on a VM) is
+        # paid early; it costs ``spin_us / period`` of one core.
+        spin_us = getattr(rt.flow, "spin_us", DEFAULT_SPIN_US)
+        if isinstance(spin_us, bool) or not isinstance(spin_us, (int, float)) or spin_us < 0:
+            raise ConfigError(f"flow {rt.name}: spin_us must be a number >= 0, not {spin_us!r}")
+        assert isinstance(rt.flow.clock, Rate)
+        self.spin_ns = min(round(spin_us * 1e3), round(rt.flow.clock.period * 1e9) // 2)
         self.rings = [SlotRing(s.name, cap) for s in rt.in_streams]
         for ring, stream in zip(self.rings, rt.in_streams, strict=True):
             eng.taps.setdefault(stream.name, []).append(ring)
@@ -286,7 +297,7 @@ class ProcessFlow:
         live.wall0[(rt.index, tick)] = w0
         if eng.writer is not None:
             eng._write_step(rec)
-        live.done[rt.index] += 1
+        live.tick_done(rt)
         live._progress()
 
     # -- child ----------------------------------------------------------------------
@@ -316,14 +327,8 @@ class ProcessFlow:
         sup.add_listener(lambda f: self._send(["fault", f.to_dict(), True]))
         clk = flow.clock
         assert isinstance(clk, Rate)
-        try:
-            os.sched_setscheduler(
-                0, os.SCHED_FIFO, os.sched_param(os.sched_get_priority_min(os.SCHED_FIFO) + 10)
-            )
-        except (PermissionError, OSError):
-            print(
-                f"retriever: realtime process {rt.name}: SCHED_FIFO not permitted", file=sys.stderr
-            )
+        _realtime_process_setup(rt.name)
+        spin_ns = self.spin_ns
         while shared.a[shared.ORIGIN] == 0:  # wait for the parent's time origin
             sleep_until_ns(monotonic_ns() + 200_000)
         origin = int(shared.a[shared.ORIGIN])
@@ -336,8 +341,9 @@ class ProcessFlow:
             t = clk.tick_ns(k)
             if t >= live.until_ns:
                 break
-            sleep_until_ns(origin + t)
+            sleep_until_ns(origin + t, spin_ns)
             now = monotonic_ns() - origin
+            w0 = wall_ns()
             key = tag_key(t, 0)
             stop = int(shared.a[shared.STOP])
             if stop != never and sup._latched is None:  # latched elsewhere: stop here, now
@@ -350,7 +356,6 @@ class ProcessFlow:
                 for p, prod in zip(rt.ports, live.producers[rt.index], strict=True)
                 if _watermark(prod, shared) < key
             )
-            w0 = wall_ns()
             n_raw = len(eng.raw)
             prep = eng.prepare(rt, key, t, late)
             if prep is not None:
@@ -377,6 +382,21 @@ class ProcessFlow:
         if shared.a[shared.QUIT] and callable(stop_fn):
             stop_fn()  # stopped by a signal: the safe action first
         os.close(self.w)
+
+
+def _realtime_process_setup(name: str) -> None:
+    """Make the forked child a realtime process: ``SCHED_FIFO`` (a warning on stderr
+    where not permitted), and ``gc.freeze()`` — everything inherited from the parent
+    moves to the permanent generation, so a collection here scans only the child's own
+    objects; without it a full collection walks the parent's whole heap and a tick is
+    late by milliseconds."""
+    try:
+        os.sched_setscheduler(
+            0, os.SCHED_FIFO, os.sched_param(os.sched_get_priority_min(os.SCHED_FIFO) + 10)
+        )
+    except (PermissionError, OSError):
+        print(f"retriever: realtime process {name}: SCHED_FIFO not permitted", file=sys.stderr)
+    gc.freeze()
 
 
 def _watermark(prod: FlowRT, shared: SharedCounters) -> int:

@@ -93,6 +93,22 @@ def test_live_equals_sim_ten_times() -> None:
         assert all(c["late"] == 0 for c in live.counts.values())
 
 
+def test_live_log_holds_the_measured_wall_times(tmp_path: Path) -> None:
+    """Concurrent tasks interleave their records; each logged record still carries the
+    wall start its own step measured, as the RunResult does."""
+    from retriever import log
+
+    res = build().run(backend="trio", until=0.5, log=str(tmp_path / "l.mcap"))
+    walls = {(r.flow, r.tick): (r.wall_start, r.wall_end) for r in res.steps()}
+    logged = {
+        (r.flow, r.tick): (r.wall_start, r.wall_end) for r in log.open(tmp_path / "l.mcap").steps()
+    }
+    assert logged == walls
+    assert all(a <= b for a, b in walls.values())
+    # the 15 ms worker step really starts before the 3 ms of work it ends after
+    assert all(b - a >= 3_000_000 for (f, _), (a, b) in walls.items() if f == "work")
+
+
 class Slow(Flow):
     """Declares 20 ms latency but takes 60 ms on tick 2."""
 
@@ -295,9 +311,27 @@ def test_both_realtime_modes_give_the_sim_trace(tmp_path: Path) -> None:
     assert [r.consumed for r in proc.steps("monitor")][1] == {"ctrl": ["ctrl.out#20"]}
     from retriever import log
 
-    assert [r.trace_key() for r in log.open(tmp_path / "p.mcap").steps()] == [
-        r.trace_key() for r in proc.steps()
-    ]
+    logged = list(log.open(tmp_path / "p.mcap").steps())
+    assert [r.trace_key() for r in logged] == [r.trace_key() for r in proc.steps()]
+    assert [r.wall_start for r in logged] == [r.wall_start for r in proc.steps()]
+
+
+class NoSpin(RTCtrlProc):
+    spin_us = 0  # sleep to each deadline, no busy-wait
+
+
+class BadSpin(RTCtrlProc):
+    spin_us = -5
+
+
+def test_process_mode_spin_is_a_checked_option_not_a_semantic() -> None:
+    assert trace(build_rt(NoSpin).run(backend="trio", until=0.6)) == trace(
+        build_rt(RTCtrl).run(until=0.6)
+    )
+    from retriever import ConfigError
+
+    with pytest.raises(ConfigError, match="spin_us must be a number >= 0, not -5"):
+        build_rt(BadSpin).run(backend="trio", until=0.1)
 
 
 class ProcActuator(Flow):
