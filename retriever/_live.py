@@ -25,8 +25,8 @@ run whose inputs all arrive in time produces the sim trace.
 
 from __future__ import annotations
 
+import bisect
 import collections
-import contextvars
 import ctypes
 import logging
 import math
@@ -40,13 +40,13 @@ from ._clocks import Rate, Trigger
 from ._errors import ConfigError
 from ._ir import GraphIR
 from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
-from ._pipeline import Pipeline
+from ._pipeline import BUILTIN_EVENTS, Pipeline
 from ._records import MICRO_BITS, key_tag, tag_key
 from ._result import RunResult
 from ._rtproc import ProcessFlow, SharedCounters
 from ._runtime import seed_flow
 from ._safety import GapWatchdog
-from ._sim import FlowRT, SimRunner, builtin_event, open_log, validate_events
+from ._sim import R_W1, FlowRT, SimRunner, builtin_event, open_log, validate_events
 
 __all__ = ["LiveRunner", "run_trio"]
 
@@ -54,10 +54,6 @@ log = logging.getLogger("retriever.live")
 
 INF = 1 << 200
 _NONE: frozenset[str] = frozenset()
-# Set while a tick publishes: trigger ticks it causes are collected to run inline.
-_INLINE: contextvars.ContextVar[list[tuple[FlowRT, int]] | None] = contextvars.ContextVar(
-    "retriever_inline_triggers", default=None
-)
 _I64_MAX = (1 << 63) - 1
 DEFAULT_MAX_WAIT = 0.05  # s; capped at half the consumer's period
 
@@ -69,6 +65,12 @@ class _Engine(SimRunner):
 
     def _push_event(self, key: int, name: str) -> None:
         self.live.on_event(key, name)
+
+    def _wall_start(self) -> int:
+        """Wall start of the record just appended, as measured by the live scheduler
+        (records of concurrent tasks interleave: the one before is not this one's)."""
+        r = self.raw[-1]
+        return self.live.wall0.get((r[0], r[1]), r[R_W1])
 
 
 class LiveRunner:
@@ -97,9 +99,10 @@ class LiveRunner:
         self.max_wait = max_wait
         eng = self.engine
         self.rts = eng.rt_list
-        # completed ticks per flow, in memory shared with realtime processes
+        # completed ticks per flow (the producers' watermarks); mirrored into memory
+        # shared with the realtime processes when there are any (tick_done)
         self.shared = SharedCounters(len(self.rts))
-        self.done = self.shared.a
+        self.done = [0] * len(self.rts)
         self.pending: list[list[int]] = [[] for _ in self.rts]  # trigger tick keys queued
         self.emitters: dict[str, list[FlowRT]] = {}
         for rt in self.rts:
@@ -109,6 +112,16 @@ class LiveRunner:
         name_to_rt = {rt.name: rt for rt in self.rts}
         for rt in self.rts:
             self.producers.append([name_to_rt[p.producer] for p in rt.ports])
+        self.inputs = [
+            [(p.name, prod) for p, prod in zip(rt.ports, prods, strict=True)]
+            for rt, prods in zip(self.rts, self.producers, strict=True)
+        ]
+        # Watermarks of Rate producers with a fixed latency change only when they
+        # complete a tick: kept up to date by tick_done(); None: computed when asked.
+        self.rate_wm: list[int | None] = [None] * len(self.rts)
+        for rt in self.rts:
+            if isinstance(rt.flow.clock, Rate) and rt.latency_ns is not None:
+                self.rate_wm[rt.index] = self.watermark(rt)
         self.realtime: list[FlowRT] = []  # thread mode
         self.procs: list[ProcessFlow] = []  # process mode
         for rt in self.rts:
@@ -143,7 +156,11 @@ class LiveRunner:
         self._seen_events: set[tuple[int, str]] = set()
         # Set by main() on the trio thread:
         self._progress_event: Any = None
-        self._trio_thread: threading.Thread | None = None
+        self._progress_waiters = 0  # tasks waiting on _progress_event
+        # Set while a tick publishes (synchronously, on the trio thread): the trigger
+        # ticks it causes are collected here and run by that tick's task, right after.
+        self._inline: list[tuple[FlowRT, int]] | None = None
+        self._trio_ident = 0  # threading.get_ident() of the trio thread
         self.nursery: Any = None
         self.locks: list[Any] = []
         self.trio0 = 0.0
@@ -160,6 +177,16 @@ class LiveRunner:
         for rt in self.rts:  # before any fork: children start from the same state
             rt.latency_rng = seed_flow(rt.flow, eng.seed)
             rt.flow.reset()
+
+    def tick_done(self, rt: FlowRT) -> None:
+        """``rt`` completed a tick (stepped or skipped): its watermark advances."""
+        i = rt.index
+        n = self.done[i] + 1
+        self.done[i] = n
+        if self.rate_wm[i] is not None:
+            self.rate_wm[i] = self.watermark(rt)
+        if self.procs:
+            self.shared.a[i] = n
 
     def _share_stop(self) -> None:
         self.shared.a[self.shared.STOP] = min(self.engine.supervisor.stop_key, _I64_MAX)
@@ -184,7 +211,7 @@ class LiveRunner:
         if lat is None:
             return INF  # "asap" producers are read as they arrive
         if isinstance(clk, Rate):
-            t_next = clk.tick_ns(int(self.done[rt.index]))
+            t_next = clk.tick_ns(self.done[rt.index])
             return tag_key(t_next + lat, 0) - 1 if lat > 0 else tag_key(t_next, 0)
         assert isinstance(clk, Trigger)
         if rt.index in _seen:  # a trigger cycle (with latency): no guarantee beyond now
@@ -216,35 +243,37 @@ class LiveRunner:
     def _unfinished(self, rt: FlowRT, key: int) -> frozenset[str]:
         """Input ports whose producer's stream is not final up to ``key``."""
         names = None
-        for port, prod in zip(rt.ports, self.producers[rt.index], strict=True):
-            if self.watermark(prod) < key:
+        rate_wm = self.rate_wm
+        for name, prod in self.inputs[rt.index]:
+            w = rate_wm[prod.index]
+            if (self.watermark(prod) if w is None else w) < key:
                 if names is None:
                     names = set()
-                names.add(port.name)
+                names.add(name)
         return _NONE if names is None else frozenset(names)
 
     # -- events ---------------------------------------------------------------------
     def on_event(self, key: int, name: str) -> None:
         """An event at tag ``key`` (called on the trio thread, or from the realtime
         thread through the inbox)."""
-        if threading.current_thread() is not self._trio_thread:
+        if threading.get_ident() != self._trio_ident:
             self._rt_inbox.append((key, name))
             os.write(self._wake_w, b"e")
             return
         if (key, name) in self._seen_events:
             return
         self._seen_events.add((key, name))
-        builtin_event(self.engine.supervisor, key, name)
-        if name == "safety_reset":
-            self._share_stop()
+        if name in BUILTIN_EVENTS:
+            builtin_event(self.engine.supervisor, key, name)
+            if name == "safety_reset":
+                self._share_stop()
         if key >> MICRO_BITS >= self.until_ns:
             return
         for rt in self.engine.subs.get(name, ()):
             pend = self.pending[rt.index]
             if key not in pend:
-                pend.append(key)
-                pend.sort()
-                inline = _INLINE.get()
+                bisect.insort(pend, key)
+                inline = self._inline
                 if inline is not None and rt.latency_ns == 0 and not rt.flow.blocking:
                     inline.append((rt, key))  # run by the publishing task, right after
                 else:
@@ -277,17 +306,9 @@ class LiveRunner:
         self._progress()
 
     async def _tick(self, rt: FlowRT, key: int) -> None:
-
-        triggered: list[tuple[FlowRT, int]] = []
-        token = _INLINE.set(triggered)
-        try:
-            await self._tick_inner(rt, key, triggered)
-        finally:
-            _INLINE.reset(token)
-
-    async def _tick_inner(self, rt: FlowRT, key: int, triggered: list[tuple[FlowRT, int]]) -> None:
         import trio
 
+        triggered: list[tuple[FlowRT, int]] = []
         lock = self.locks[rt.index]
         try:  # uncontended (the usual case): no extra trip through the scheduler
             lock.acquire_nowait()
@@ -298,15 +319,25 @@ class LiveRunner:
             late = self._unfinished(rt, key)
             if late:  # wait for the producers, up to max_wait past the deadline
                 deadline = self._trio_deadline(t_ns) + self._max_wait_s(rt)
-                with trio.move_on_at(deadline):
-                    while self._unfinished(rt, key):
-                        await self._progress_event.wait()
+                self._progress_waiters += 1
+                try:
+                    with trio.move_on_at(deadline):
+                        while self._unfinished(rt, key):
+                            await self._progress_event.wait()
+                finally:
+                    self._progress_waiters -= 1
                 late = self._unfinished(rt, key)
             eng = self.engine
-            w0 = wall_ns()
-            prep = eng.prepare(rt, key, t_ns, late)
-            if prep is not None:
-                self.wall0[(rt.index, prep.tick)] = w0
+            self.wall0[(rt.index, rt.ticks)] = wall_ns()  # the tick prepare() takes
+            fast = rt.live_fast
+            if fast is not None and not late:  # the generated plain-Latest step
+                self._inline = triggered
+                try:
+                    fast(key, t_ns)
+                finally:
+                    self._inline = None
+                self._check_deadline(rt, t_ns)
+            elif (prep := eng.prepare(rt, key, t_ns, late)) is not None:
                 try:
                     if rt.latency_ns != 0 or rt.flow.blocking:
                         outs, events = await trio.to_thread.run_sync(eng.execute, prep)
@@ -319,10 +350,12 @@ class LiveRunner:
                     if rt.latency_ns is None:  # "asap": measured completion time
                         out_key = max(tag_key(self.logical_now_ns(), 0), key + 1)
                     self._check_deadline(rt, t_ns)
-                    eng.finish(prep, outs, events, out_key)
-            else:
-                self.wall0[(rt.index, rt.ticks - 1)] = w0
-            self.done[rt.index] += 1
+                    self._inline = triggered
+                    try:
+                        eng.finish(prep, outs, events, out_key)
+                    finally:
+                        self._inline = None
+            self.tick_done(rt)
         finally:
             lock.release()
         self._progress()
@@ -338,11 +371,11 @@ class LiveRunner:
             self.deadline_misses[rt.index] += 1
 
     def _progress(self) -> None:
-        ev = self._progress_event
-        import trio
-
-        self._progress_event = trio.Event()
-        ev.set()
+        """Wake every tick waiting for a producer (nothing to do when none waits)."""
+        if self._progress_waiters:
+            ev = self._progress_event
+            self._progress_event = type(ev)()
+            ev.set()
 
     async def _external(self, t_ns: int, name: str) -> None:
         import trio
@@ -377,7 +410,7 @@ class LiveRunner:
         import trio
 
         eng = self.engine
-        self._trio_thread = threading.current_thread()
+        self._trio_ident = threading.get_ident()
         self._progress_event = trio.Event()
         self.locks = [trio.StrictFIFOLock() for _ in self.rts]
         self._wake_r, self._wake_w = os.pipe()
@@ -388,6 +421,9 @@ class LiveRunner:
             if isinstance(clk, Rate) and not rt.flow.realtime:
                 groups.setdefault((clk.hz_exact, clk.phase_ns), []).append(rt)
         threads = [_RealtimeThread(self, rt) for rt in self.realtime]
+        for rt in self.rts:  # after the writer is attached: the fast step logs too
+            inline = rt.latency_ns == 0 and not rt.flow.blocking and not rt.flow.realtime
+            rt.live_fast = eng.plain_step(rt) if inline else None
         old_switch = sys.getswitchinterval()
         try:
             async with trio.open_nursery() as outer:
@@ -468,7 +504,6 @@ class _RealtimeThread(threading.Thread):
         self.live, self.rt = live, rt
         self.stop = threading.Event()
         self.max_missed = int(getattr(rt.flow, "max_missed", 3))
-        self.lateness_ns: list[int] = []
 
     def _elevate(self) -> None:
         try:
@@ -500,23 +535,19 @@ class _RealtimeThread(threading.Thread):
                 return
             sleep_until_ns(live.mono0 + t)
             now = live.logical_now_ns()
-            self.lateness_ns.append(now - t)
             key = tag_key(t, 0)
             watchdog.tick(now - t, key_tag(key), wall_ns())
             late = live._unfinished(rt, key)  # never waits: not final yet = late
-            w0 = wall_ns()
+            live.wall0[(rt.index, rt.ticks)] = wall_ns()  # the tick prepare() takes
             prep = eng.prepare(rt, key, t, late)
             if prep is not None:
-                live.wall0[(rt.index, prep.tick)] = w0
                 try:
                     outs, events = eng.execute(prep)
                 except Exception as e:
                     eng._step_failed(rt, prep.tick, key, e, tuple(prep.sels), prep.detail)
                 else:
                     eng.finish(prep, outs, events)
-            else:
-                live.wall0[(rt.index, rt.ticks - 1)] = w0
-            live.done[rt.index] += 1
+            live.tick_done(rt)
             os.write(live._wake_w, b"s")
             k += 1
 

@@ -111,6 +111,7 @@ class FlowRT:
         "last_out_ns",
         "latency_ns",
         "latency_rng",
+        "live_fast",
         "log_full",
         "name",
         "out_stream",
@@ -147,6 +148,7 @@ class FlowRT:
         self.plain_inputs: list[tuple[Stream, Any]] = []
         self.zero_latency = False
         self.fast: Callable[[int, int], None]
+        self.live_fast: Callable[[int, int], None] | None = None  # set by the live backend
         self.latency_rng: Any = None
 
 
@@ -431,12 +433,7 @@ class SimRunner:
         pop, push = heapq.heappop, heapq.heappush
         self._start_wall = time_ns()
         for rt in self.rt_list:
-            if not rt.plain:
-                rt.fast = self._generic(rt)
-            elif self.writer is None:
-                rt.fast = make_plain_step(rt, self, time_ns, _LazyMeta)
-            else:
-                rt.fast = self._logged(make_plain_step(rt, self, time_ns, _LazyMeta))
+            rt.fast = self.plain_step(rt) or self._generic(rt)
         if self.arrival:
             self._run_collecting()
             return self._result()
@@ -821,6 +818,15 @@ class SimRunner:
     # The writer gets each raw record as it is appended and turns it into a log row on
     # its own thread (_log_row): no StepRecord or Message objects per step. Each output
     # value is encoded once, here, for the log and for its hash.
+
+    def plain_step(self, rt: FlowRT) -> Callable[[int, int], None] | None:
+        """The generated step function of a plain flow (:mod:`._simfast`: select,
+        call, publish and record in one), logging its record when the run logs; None
+        for other flows."""
+        if not rt.plain:
+            return None
+        step = make_plain_step(rt, self, time_ns, _LazyMeta)
+        return step if self.writer is None else self._logged(step)
 
     def _logged(self, step: Callable[[int, int], None]) -> Callable[[int, int], None]:
         """``step`` (a generated plain step, which knows no writer) logging its record.
