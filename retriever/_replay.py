@@ -285,6 +285,7 @@ _fields = attrgetter(*StepRecord.FIELDS)
 
 
 def _record_row(rec: StepRecord) -> Sequence[Any]:
+    """A RunResult's record as a row, with the container types a log's rows have."""
     t, m = rec.tag
     row = list(_fields(rec))
     row[_TAG] = (t, m)
