@@ -186,6 +186,15 @@ def floor_lateness(cycles: int, spin_us: int) -> tuple[np.ndarray, int]:
     return lat, int(np.sum(lat > 1000))
 
 
+def steal_ms() -> float:
+    """CPU time stolen from this VM by the hypervisor so far, all cores (ms)."""
+    import os
+
+    with open("/proc/stat") as f:
+        fields = f.readline().split()
+    return int(fields[8]) * 1000 / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def fmt_size(n: int) -> str:
     for unit, f in (("MB", 1 << 20), ("KB", 1 << 10)):
         if n >= f:
@@ -245,7 +254,9 @@ def edge_part(args: argparse.Namespace) -> None:
 
 def rt_part(args: argparse.Namespace) -> None:
     print(f"\n2. realtime controller at 1 kHz, {args.cycles} cycles: step-start lateness (us)")
-    print(f"{'mode':>8} {'case':>22} {'p50':>8} {'p99':>8} {'max':>9} {'missed':>7}")
+    print(
+        f"{'mode':>8} {'case':>22} {'p50':>8} {'p99':>8} {'max':>9} {'missed':>7} {'steal ms':>9}"
+    )
     from retriever._rtproc import DEFAULT_SPIN_US
 
     cases: list[tuple[str, str, Any]] = [
@@ -258,12 +269,15 @@ def rt_part(args: argparse.Namespace) -> None:
                 (mode, name, lambda m=mode, ld=loaded: controller_lateness(m, ld, args.cycles))
             )
     for mode, name, run in cases:
+        s0 = steal_ms()
         lat, missed = run()
+        stolen = steal_ms() - s0
         p50, p99, mx = np.percentile(lat, [50, 99, 100])
-        print(f"{mode:>8} {name:>22} {p50:>8.1f} {p99:>8.1f} {mx:>9.1f} {missed:>7}")
+        print(f"{mode:>8} {name:>22} {p50:>8.1f} {p99:>8.1f} {mx:>9.1f} {missed:>7} {stolen:>9.0f}")
     print(
         "floor: no retriever code, the same sleep + spin as process mode — the periods this "
-        "machine itself misses"
+        "machine itself misses. steal: CPU time the hypervisor took from this VM during the "
+        "case (/proc/stat), all cores"
     )
 
 

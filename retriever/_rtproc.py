@@ -86,31 +86,34 @@ class SlotRing:
         _SEQ.pack_into(mm, off, seq + 2)
 
     def newest(self, key: int) -> tuple[int, int, int] | None:
-        """(index, key, t_ns) of the newest message with tag key <= ``key``."""
+        """(index, key, t_ns) of the newest message with tag key <= ``key``.
+
+        A slot the parent is writing right now is passed over, never waited for: the
+        writer may be a thread that just lost the GIL, and waiting for it here would
+        hand a realtime process a millisecond stall. What is being written is a newer
+        message (not yet final: its producer's watermark has not moved, so the port is
+        already ``late``) overwriting the ring's oldest slot.
+        """
         best = None
         mm = self.mm
         for s in range(SLOTS):
             off = s * self.stride
-            while True:
-                seq, mkey, t_ns, idx, _n = _HDR.unpack_from(mm, off)
-                if seq & 1:
-                    continue
-                if _SEQ.unpack_from(mm, off)[0] == seq:
-                    break
+            seq, mkey, t_ns, idx, _n = _HDR.unpack_from(mm, off)
+            if seq & 1 or _SEQ.unpack_from(mm, off)[0] != seq:
+                continue  # being written (or was, during the read)
             if seq and mkey <= key and (best is None or idx > best[0]):
                 best = (idx, mkey, t_ns)
         return best
 
     def payload(self, index: int) -> bytes | None:
-        """The payload of message ``index`` if its slot still holds it."""
+        """The payload of message ``index`` if its slot still holds it (None once it
+        is being overwritten)."""
         mm, off = self.mm, (index % SLOTS) * self.stride
-        while True:
-            seq, _k, _t, idx, n = _HDR.unpack_from(mm, off)
-            if seq & 1:
-                continue
-            data = bytes(mm[off + _HDR.size : off + _HDR.size + n])
-            if _SEQ.unpack_from(mm, off)[0] == seq:
-                return data if idx == index else None
+        seq, _k, _t, idx, n = _HDR.unpack_from(mm, off)
+        if seq & 1 or idx != index:
+            return None
+        data = bytes(mm[off + _HDR.size : off + _HDR.size + n])
+        return data if _SEQ.unpack_from(mm, off)[0] == seq else None
 
 
 class _SlotStream:
