@@ -56,6 +56,10 @@ INF = 1 << 200
 _NONE: frozenset[str] = frozenset()
 _I64_MAX = (1 << 63) - 1
 DEFAULT_MAX_WAIT = 0.05  # s; capped at half the consumer's period
+# Delivered events are remembered this long (s) to drop a second delivery of the same
+# event at the same tag; the set is pruned whenever it has doubled (at least this big).
+SEEN_EVENTS_S = 10.0
+SEEN_EVENTS_PRUNE = 4096
 
 
 class _Engine(SimRunner):
@@ -153,7 +157,10 @@ class LiveRunner:
         ]
         self.stopped_by: str | None = None
         self._rt_inbox: collections.deque[tuple[int, str]] = collections.deque()
+        # Events already delivered (the same event at the same tag triggers once),
+        # forgotten once older than SEEN_EVENTS_S so a long run does not grow it.
         self._seen_events: set[tuple[int, str]] = set()
+        self._seen_prune_at = SEEN_EVENTS_PRUNE
         # Set by main() on the trio thread:
         self._progress_event: Any = None
         self._progress_waiters = 0  # tasks waiting on _progress_event
@@ -260,9 +267,14 @@ class LiveRunner:
             self._rt_inbox.append((key, name))
             os.write(self._wake_w, b"e")
             return
-        if (key, name) in self._seen_events:
+        seen = self._seen_events
+        if (key, name) in seen:
             return
-        self._seen_events.add((key, name))
+        seen.add((key, name))
+        if len(seen) >= self._seen_prune_at:
+            horizon = tag_key(self.logical_now_ns() - round(SEEN_EVENTS_S * 1e9), 0)
+            self._seen_events = seen = {e for e in seen if e[0] >= horizon}
+            self._seen_prune_at = max(SEEN_EVENTS_PRUNE, 2 * len(seen))
         if name in BUILTIN_EVENTS:
             builtin_event(self.engine.supervisor, key, name)
             if name == "safety_reset":
