@@ -8,4 +8,6 @@ source "$here/scripts/setup.sh"
 cd "$here"
 echo "== ruff"; ruff check . && ruff format --check .
 echo "== mypy"; mypy
-echo "== pytest"; pytest "$@"
+# Each test has its own 120 s limit (pyproject.toml); this caps the whole run, so a hang
+# outside any test (say, at interpreter exit) fails instead of stalling CI.
+echo "== pytest"; timeout --kill-after=30 2400 pytest "$@"
