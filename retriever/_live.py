@@ -551,14 +551,9 @@ class _RealtimeThread(threading.Thread):
             watchdog.tick(now - t, key_tag(key), wall_ns())
             late = live._unfinished(rt, key)  # never waits: not final yet = late
             live.wall0[(rt.index, rt.ticks)] = wall_ns()  # the tick prepare() takes
-            prep = eng.prepare(rt, key, t, late)
-            if prep is not None:
-                try:
-                    outs, events = eng.execute(prep)
-                except Exception as e:
-                    eng._step_failed(rt, prep.tick, key, e, tuple(prep.sels), prep.detail)
-                else:
-                    eng.finish(prep, outs, events)
+            done = eng.run_step(rt, key, t, late)
+            if done is not None:
+                eng.finish(*done)
             live.tick_done(rt)
             os.write(live._wake_w, b"s")
             k += 1

@@ -360,26 +360,22 @@ class ProcessFlow:
                 if _watermark(prod, shared) < key
             )
             n_raw = len(eng.raw)
-            prep = eng.prepare(rt, key, t, late)
-            if prep is not None:
-                try:
-                    outs, events = eng.execute(prep)
-                except Exception as e:
-                    eng._step_failed(rt, prep.tick, key, e, tuple(prep.sels), prep.detail)
-                else:
-                    out = None
-                    if outs or events:
-                        out = [eng._out_key(rt, key, t), [(o, encode(v)) for o, v in outs]]
-                    self._send(
-                        ["step", prep.tick, key, None, list(prep.sels), out,
-                         list(events) or None, prep.detail, w0, wall_ns(), sorted(late)]
-                    )  # fmt: skip
-                    k += 1
-                    continue
-            r = eng.raw[n_raw]  # a skipped or failed step: send its record as made
-            self._send(
-                ["step", r[1], key, r[3], list(r[4]), None, None, r[7], w0, r[R_W1], sorted(late)]
-            )
+            done = eng.run_step(rt, key, t, late)
+            if done is not None:
+                prep, outs, events = done
+                out = None
+                if outs or events:
+                    out = [eng._out_key(rt, key, t), [(o, encode(v)) for o, v in outs]]
+                self._send(
+                    ["step", prep.tick, key, None, list(prep.sels), out,
+                     list(events) or None, prep.detail, w0, wall_ns(), sorted(late)]
+                )  # fmt: skip
+            else:
+                r = eng.raw[n_raw]  # a skipped or failed step: send its record as made
+                self._send(
+                    ["step", r[1], key, r[3], list(r[4]), None, None, r[7], w0, r[R_W1],
+                     sorted(late)]
+                )  # fmt: skip
             k += 1
         stop_fn = getattr(flow, "safe_stop", None)
         if shared.a[shared.QUIT] and callable(stop_fn):

@@ -723,6 +723,22 @@ class SimRunner:
             port.apply(commit)
         return Prepared(rt, tick, key, t_ns, sels, values, detail, flags, late)
 
+    def run_step(
+        self, rt: FlowRT, key: int, t_ns: int, late: frozenset[str] = frozenset()
+    ) -> tuple[Prepared, list[tuple[str, Any]], list[str]] | None:
+        """:meth:`prepare` and :meth:`execute` in this thread: the prepared step, its
+        outputs and events, for the caller to publish — or None when the step was
+        skipped or failed (its record is made)."""
+        prep = self.prepare(rt, key, t_ns, late)
+        if prep is None:
+            return None
+        try:
+            outs, events = self.execute(prep)
+        except Exception as e:
+            self._step_failed(rt, prep.tick, key, e, tuple(prep.sels), prep.detail)
+            return None
+        return prep, outs, events
+
     @staticmethod
     def execute(prep: Prepared) -> tuple[list[tuple[str, Any]], list[str]]:
         """Call the step (touches only the flow: safe in a worker thread)."""
