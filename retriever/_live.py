@@ -5,7 +5,9 @@
   another. A flow's ticks are serialised by a FIFO lock (a step never overlaps the
   previous one of the same flow).
 - Steps that may block — declared latency > 0, ``"asap"``, or ``blocking = True`` —
-  run in worker threads (``trio.to_thread``); cheap steps run on the trio thread.
+  run in worker threads (``trio.to_thread``); cheap steps run on the trio thread
+  (plain-``Latest`` ones through the sim's generated step function), and the cheap
+  trigger ticks a publish causes run in the publishing task, with no scheduler round.
 - ``realtime = True`` flows run in a dedicated thread of their own (see
   :class:`_RealtimeThread`): absolute deadlines on the monotonic clock, SCHED_FIFO where
   permitted (a logged warning where not), 1 ns timer slack, and a gap watchdog that
