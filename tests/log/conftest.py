@@ -13,9 +13,13 @@ import numpy as np
 import pytest
 
 import retriever
+from retriever._cli import main
+from retriever._program import load_module
 from retriever._records import Drop, Fault, Message, StepRecord, tag_key
 
 MS = 1_000_000
+#: The program the CLI tests record their logs with.
+CLI_PROGRAM = Path(__file__).resolve().parent / "cli_program.py"
 IR_JSON = '{"name": "Agent", "flows": [{"name": "cam"}], "edges": []}'
 
 
@@ -157,3 +161,22 @@ def child_env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
     return env
+
+
+@pytest.fixture(scope="session")
+def cli() -> Callable[..., tuple[int, str]]:
+    """``cli("replay", path, ...)``: run the ``retriever`` command in-process; (exit
+    status, stdout)."""
+
+    def run(*argv: str) -> tuple[int, str]:
+        out = io.StringIO()
+        code = main(list(argv), out=out)
+        return code, out.getvalue()
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def prog() -> Any:
+    """The CLI tests' program module (``cli_program.py``), loaded by path."""
+    return load_module(str(CLI_PROGRAM))

@@ -13,23 +13,10 @@ import numpy as np
 import pytest
 
 import retriever.log as rlog
-from retriever._cli import main
 from retriever._cli_log import timeline_figure
-from retriever._program import load_module
 from retriever._records import StepRecord
 
 PROG = Path(__file__).resolve().parent / "cli_program.py"
-
-
-def run(*argv: str) -> tuple[int, str]:
-    out = io.StringIO()
-    code = main(list(argv), out=out)
-    return code, out.getvalue()
-
-
-@pytest.fixture(scope="module")
-def prog() -> ModuleType:
-    return load_module(str(PROG))
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +43,8 @@ def late_log(prog: ModuleType, log: Path) -> Path:
 # -- info ------------------------------------------------------------------------------
 
 
-def test_info_reports_header_facts_counts_and_rates(log):
-    code, text = run("log", "info", str(log))
+def test_info_reports_header_facts_counts_and_rates(cli, log):
+    code, text = cli("log", "info", str(log))
     assert code == 0
     lines = text.splitlines()
     assert lines[0].startswith(f"log         {log} (0.1")
@@ -89,14 +76,14 @@ def test_info_reports_header_facts_counts_and_rates(log):
     ]
 
 
-def test_info_counts_late_steps_and_flags_a_log_cut_short(late_log, tmp_path):
-    code, text = run("log", "info", str(late_log))
+def test_info_counts_late_steps_and_flags_a_log_cut_short(cli, late_log, tmp_path):
+    code, text = cli("log", "info", str(late_log))
     assert code == 0
     assert "ctrl   50 Hz     250       16     4       0      0   50.00 Hz    100.0%" in text
     data = late_log.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) - 100])  # the summary section and footer are gone
-    code, text = run("log", "info", str(cut))
+    code, text = cli("log", "info", str(cut))
     assert code == 0
     assert "format      version 1, truncated (cut short; read up to its last complete chunk)" in (
         text
@@ -143,11 +130,11 @@ def test_timeline_draws_one_labelled_lane_per_flow_and_marks_step_kinds(late_log
         plt.close(tl.figure)
 
 
-def test_timeline_png_for_a_real_log(log, tmp_path):
+def test_timeline_png_for_a_real_log(cli, log, tmp_path):
     from PIL import Image
 
     png = tmp_path / "timeline.png"
-    code, text = run("log", "timeline", str(log), "-o", str(png))
+    code, text = cli("log", "timeline", str(log), "-o", str(png))
     assert code == 0
     assert text == f"wrote {png} (1600x433 px): 4 lanes, 875 steps, 0–5 s\n"
     with Image.open(png) as im:
@@ -159,15 +146,15 @@ def test_timeline_png_for_a_real_log(log, tmp_path):
     assert (px[:, :60] < 200).any()
 
 
-def test_timeline_window_lanes_and_thinning(log, tmp_path):
+def test_timeline_window_lanes_and_thinning(cli, log, tmp_path):
     png = tmp_path / "t.png"
-    code, text = run(
+    code, text = cli(
         "log", "timeline", str(log), "-o", str(png), "--from", "1", "--to", "2", "--flows",
         "ctrl,state",
     )  # fmt: skip
     assert code == 0
     assert text == f"wrote {png} (1600x309 px): 2 lanes, 150 steps, 1–2 s\n"
-    code, text = run("log", "timeline", str(log), "-o", str(png), "--max-lines", "40")
+    code, text = cli("log", "timeline", str(log), "-o", str(png), "--max-lines", "40")
     assert code == 0
     thinned = text.splitlines()[1]
     assert thinned.startswith("input lines thinned: ") and thinned.endswith(
@@ -177,22 +164,22 @@ def test_timeline_window_lanes_and_thinning(log, tmp_path):
     assert 0 < drawn <= 40
 
 
-def test_timeline_bad_arguments(log, tmp_path, capsys):
+def test_timeline_bad_arguments(cli, log, tmp_path, capsys):
     png = str(tmp_path / "t.png")
-    assert run("log", "timeline", str(log), "-o", png, "--flows", "nope")[0] == 2
+    assert cli("log", "timeline", str(log), "-o", png, "--flows", "nope")[0] == 2
     assert "the log has no flow 'nope'" in capsys.readouterr().err
-    assert run("log", "timeline", str(log), "-o", png, "--from", "3", "--to", "2")[0] == 2
+    assert cli("log", "timeline", str(log), "-o", png, "--from", "3", "--to", "2")[0] == 2
     assert "--to 2 must be later than --from 3" in capsys.readouterr().err
 
 
 # -- export ----------------------------------------------------------------------------
 
 
-def test_export_jsonl_round_trips_values(log, tmp_path):
+def test_export_jsonl_round_trips_values(cli, log, tmp_path):
     r = rlog.open(log)
     for stream in ("state.out", "plan.out", "cam.out"):
         out = tmp_path / f"{stream}.jsonl"
-        code, text = run("log", "export", str(log), "--stream", stream, "-o", str(out))
+        code, text = cli("log", "export", str(log), "--stream", stream, "-o", str(out))
         assert code == 0
         rows = [json.loads(line) for line in out.read_text().splitlines()]
         msgs = list(r.messages(stream))
@@ -207,9 +194,9 @@ def test_export_jsonl_round_trips_values(log, tmp_path):
                 assert np.array_equal(np.array(row["value"], dtype=m.value.dtype), m.value)
 
 
-def test_export_csv_flattens_small_arrays_and_dicts(log):
+def test_export_csv_flattens_small_arrays_and_dicts(cli, log):
     r = rlog.open(log)
-    code, text = run("log", "export", str(log), "--stream", "state.out", "--format", "csv")
+    code, text = cli("log", "export", str(log), "--stream", "state.out", "--format", "csv")
     assert code == 0
     rows = list(csv.DictReader(io.StringIO(text)))
     assert list(rows[0]) == [
@@ -222,14 +209,14 @@ def test_export_csv_flattens_small_arrays_and_dicts(log):
         got = [float(row[f"value[{i}]"]) for i in range(3)]
         assert got == m.value.tolist()  # floats are written exactly (repr)
 
-    code, text = run("log", "export", str(log), "--stream", "plan.out", "--format", "csv")
+    code, text = cli("log", "export", str(log), "--stream", "plan.out", "--format", "csv")
     rows = list(csv.DictReader(io.StringIO(text)))
     assert list(rows[0])[-2:] == ["value.goal", "value.k"]
     assert [(float(x["value.goal"]), int(x["value.k"])) for x in rows] == [
         (m.value["goal"], m.value["k"]) for m in r.messages("plan.out")
     ]
 
-    code, text = run("log", "export", str(log), "--stream", "cam.out", "--format", "csv")
+    code, text = cli("log", "export", str(log), "--stream", "cam.out", "--format", "csv")
     first = next(csv.DictReader(io.StringIO(text)))  # a 4x4 frame: one column per pixel
     frame = r.message("cam.out#0").value
     assert [int(first[f"value[{i},{j}]"]) for i in range(4) for j in range(4)] == (
@@ -237,20 +224,20 @@ def test_export_csv_flattens_small_arrays_and_dicts(log):
     )
 
 
-def test_export_step_records(log):
+def test_export_step_records(cli, log):
     r = rlog.open(log)
-    code, text = run("log", "export", str(log), "--stream", "steps")
+    code, text = cli("log", "export", str(log), "--stream", "steps")
     assert code == 0
     rows = [json.loads(line) for line in text.splitlines()]
     assert [StepRecord.from_dict(d) for d in rows] == list(r.steps())
-    code, text = run("log", "export", str(log), "--stream", "steps", "--format", "csv")
+    code, text = cli("log", "export", str(log), "--stream", "steps", "--format", "csv")
     rows = list(csv.DictReader(io.StringIO(text)))
     assert len(rows) == 875
     skipped = [(x["flow"], int(x["tick"]), x["skipped"]) for x in rows if x["skipped"]]
     assert skipped[:3] == [("ctrl", 0, "waiting:state"), ("plan", 0, "waiting:cam"),
                            ("ctrl", 150, "safety_latched")]  # fmt: skip
     assert json.loads(rows[-1]["consumed"]) == list(r.steps())[-1].consumed
-    code, text = run("log", "export", str(log), "--stream", "faults", "--format", "csv")
+    code, text = cli("log", "export", str(log), "--stream", "faults", "--format", "csv")
     header, row = text.splitlines()
     assert header == "tag_ns,tag_m,t,kind,source,cause,wall_ns"
     *fields, wall = row.split(",")
@@ -258,8 +245,8 @@ def test_export_step_records(log):
     assert int(wall) > 1_600_000_000 * 10**9  # the wall time the fault was latched
 
 
-def test_export_unknown_stream(log, capsys):
-    assert run("log", "export", str(log), "--stream", "stat.out")[0] == 2
+def test_export_unknown_stream(cli, log, capsys):
+    assert cli("log", "export", str(log), "--stream", "stat.out")[0] == 2
     err = capsys.readouterr().err
     assert err == (
         f"retriever: no stream 'stat.out' in {log} (did you mean 'state.out'?); it has: "

@@ -15,23 +15,11 @@ import pytest
 
 import retriever
 import retriever.log as rlog
-from retriever._cli import main
-from retriever._program import load_module, load_program
+from retriever._program import load_program
 from retriever._records import Message
 
-PROG = Path(__file__).resolve().parents[1] / "log" / "cli_program.py"
+PROG = Path(__file__).resolve().parent / "cli_program.py"
 MAGIC = b"\x89MCAP0\r\n"
-
-
-def run(*argv: str) -> tuple[int, str]:
-    out = io.StringIO()
-    code = main(list(argv), out=out)
-    return code, out.getvalue()
-
-
-@pytest.fixture(scope="module")
-def prog() -> ModuleType:
-    return load_module(str(PROG))
 
 
 @pytest.fixture(scope="module")
@@ -58,9 +46,9 @@ def re_executed(res: Any, until_ns: int | None = None) -> int:
     )
 
 
-def test_a_sim_log_of_the_canonical_agent_replays_with_zero_divergences(canonical_log):
+def test_a_sim_log_of_the_canonical_agent_replays_with_zero_divergences(cli, canonical_log):
     path, res = canonical_log
-    code, text = run("replay", str(path))
+    code, text = cli("replay", str(path))
     n = re_executed(res)
     assert n == 1065  # 5 s: ctrl 1000, monitor 50, vla 10, belief 2, planner 2, teleop 1
     assert code == 0
@@ -68,9 +56,9 @@ def test_a_sim_log_of_the_canonical_agent_replays_with_zero_divergences(canonica
     assert "first divergence" not in text
 
 
-def test_flows_and_until_limit_what_is_replayed(test_log):
+def test_flows_and_until_limit_what_is_replayed(cli, test_log):
     path, res = test_log
-    code, text = run("replay", str(path), "--flows", "ctrl", "--until", "2")
+    code, text = cli("replay", str(path), "--flows", "ctrl", "--until", "2")
     expected = sum(1 for r in res.steps("ctrl") if r.tag[0] < 2_000_000_000)
     assert expected == 100
     assert code == 0 and f"\n{expected} steps, 0 divergences\n" in text
@@ -78,7 +66,7 @@ def test_flows_and_until_limit_what_is_replayed(test_log):
 
 
 def test_a_tampered_message_diverges_exactly_at_the_step_that_consumed_it(
-    prog: ModuleType, test_log: tuple[Path, Any], tmp_path: Path
+    cli, prog: ModuleType, test_log: tuple[Path, Any], tmp_path: Path
 ) -> None:
     path, res = test_log
     victim = next(r for r in res.steps("plan") if r.tick == 10)
@@ -95,7 +83,7 @@ def test_a_tampered_message_diverges_exactly_at_the_step_that_consumed_it(
 
     bad = tmp_path / "tampered.mcap"
     prog.copy_log(path, bad, message=tamper)
-    code, text = run("replay", str(bad))
+    code, text = cli("replay", str(bad))
     assert code == 1
     lines = text.splitlines()
     i = lines.index(next(x for x in lines if x.startswith("first divergence:")))
@@ -116,6 +104,7 @@ def test_a_tampered_message_diverges_exactly_at_the_step_that_consumed_it(
 
 
 def test_swap_with_a_flow_that_differs_after_2_s_diverges_at_the_first_step_after_2_s(
+    cli,
     test_log,
 ):
     path, res = test_log
@@ -123,7 +112,7 @@ def test_swap_with_a_flow_that_differs_after_2_s_diverges_at_the_first_step_afte
         r for r in res.steps("ctrl") if r.tag[0] > 2_000_000_000 and r.skipped is None
     )
     assert first_after.tick == 101
-    code, text = run("replay", str(path), "--swap", f"ctrl={PROG}:CtrlAfter2")
+    code, text = cli("replay", str(path), "--swap", f"ctrl={PROG}:CtrlAfter2")
     assert code == 1
     assert f"swap: ctrl -> {PROG}:CtrlAfter2 (counterfactual replay)" in text
     assert "first divergence: ctrl tick 101 at t = 2.02 s, tag (2020000000, 0)\n" in text
@@ -134,15 +123,15 @@ def test_swap_with_a_flow_that_differs_after_2_s_diverges_at_the_first_step_afte
     assert f"\n{re_executed(res)} steps, {executed_after} divergences\n" in text
 
 
-def test_a_stream_logged_as_ids_only_cannot_feed_a_replayed_consumer(prog, test_log, tmp_path):
+def test_a_stream_logged_as_ids_only_cannot_feed_a_replayed_consumer(cli, prog, test_log, tmp_path):
     path, res = test_log
     ids = tmp_path / "ids.mcap"
     prog.copy_log(path, ids, ids_only={"plan.out"})
     assert not rlog.open(ids).message("plan.out#0").logged
     # Re-executing plan recomputes its outputs: nothing is missing.
-    assert run("replay", str(ids))[0] == 0
+    assert cli("replay", str(ids))[0] == 0
     # Re-executing ctrl alone needs plan's values, which the log does not have.
-    code, text = run("replay", str(ids), "--flows", "ctrl")
+    code, text = cli("replay", str(ids), "--flows", "ctrl")
     first = next(r for r in res.steps("ctrl") if r.consumed.get("plan"))
     assert code == 1
     assert f"first divergence: ctrl tick {first.tick} at t = " in text
@@ -150,21 +139,21 @@ def test_a_stream_logged_as_ids_only_cannot_feed_a_replayed_consumer(prog, test_
     assert "  missing:  plan.out#0 (logged as IDs only, or cut off with the log); " in text
 
 
-def test_program_option_supplies_the_pipeline(test_log):
+def test_program_option_supplies_the_pipeline(cli, test_log):
     path, res = test_log
-    code, text = run("replay", str(path), "--program", f"{PROG}:build")
+    code, text = cli("replay", str(path), "--program", f"{PROG}:build")
     assert code == 0 and f"\n{re_executed(res)} steps, 0 divergences\n" in text
 
 
-def test_progress_bar_goes_to_stderr(test_log, capsys):
+def test_progress_bar_goes_to_stderr(cli, test_log, capsys):
     path, _ = test_log
-    code, text = run("replay", str(path), "--progress")
+    code, text = cli("replay", str(path), "--progress")
     err = capsys.readouterr().err
     assert code == 0 and "replay [" not in text
     assert err.startswith("\rreplay [") and err.endswith("] 100% 275/275 records\n")
 
 
-def test_a_log_cut_short_replays_up_to_its_last_chunk(prog, tmp_path):
+def test_a_log_cut_short_replays_up_to_its_last_chunk(cli, prog, tmp_path):
     path = tmp_path / "full.mcap"
     from retriever._program import load_program as lp
 
@@ -173,7 +162,7 @@ def test_a_log_cut_short_replays_up_to_its_last_chunk(prog, tmp_path):
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
-    code, text = run("replay", str(cut))
+    code, text = cli("replay", str(cut))
     n = rlog.open(cut).step_count()
     assert 0 < n < 875
     assert code == 0
@@ -192,7 +181,7 @@ def _mcap(metadata: dict[str, str]) -> bytes:
     return buf.getvalue()
 
 
-def test_unreadable_logs_exit_2_with_one_line(test_log, tmp_path, capsys):
+def test_unreadable_logs_exit_2_with_one_line(cli, test_log, tmp_path, capsys):
     path, _ = test_log
     data = path.read_bytes()
     corrupt = bytearray(data)
@@ -219,7 +208,7 @@ def test_unreadable_logs_exit_2_with_one_line(test_log, tmp_path, capsys):
         if content is not None:
             p.write_bytes(content)
         for argv in (["replay", str(p)], ["log", "info", str(p)]):
-            code, text = run(*argv)
+            code, text = cli(*argv)
             err = capsys.readouterr().err
             assert code == 2, (name, argv)
             assert text == "" or not text.strip().endswith("divergences")
@@ -241,11 +230,11 @@ def test_the_installed_command_prints_no_traceback(tmp_path):
     assert proc.stderr.startswith(f"retriever: {bad}: ") and proc.stderr.count("\n") == 1
 
 
-def test_bad_arguments_exit_2(test_log, capsys):
+def test_bad_arguments_exit_2(cli, test_log, capsys):
     path, _ = test_log
-    assert run("replay", str(path), "--flows", "ctl")[0] == 2
+    assert cli("replay", str(path), "--flows", "ctl")[0] == 2
     assert "the log has no flow 'ctl'; its flows: cam, plan, state, ctrl" in capsys.readouterr().err
-    assert run("replay", str(path), "--swap", "ctrl")[0] == 2
+    assert cli("replay", str(path), "--swap", "ctrl")[0] == 2
     assert "expected FLOW=pkg.mod:Class" in capsys.readouterr().err
-    assert run("replay", str(path), "--swap", f"ctrl={PROG}:Missing")[0] == 2
+    assert cli("replay", str(path), "--swap", f"ctrl={PROG}:Missing")[0] == 2
     assert "has no attribute 'Missing'" in capsys.readouterr().err
