@@ -27,17 +27,16 @@ from __future__ import annotations
 
 import itertools
 import random
-import threading
 from collections import deque
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Literal
 
 from retriever.drivers.can import encode_error_frame, motor_model
 
 from retriever import OS_CLOCK, Clock
 
+from .._service import ServiceThread
 from ._motor import EmulatedMitMotor
 from ._transports import Frame, SlcanTransport, SocketcandTransport, Transport, VirtualTransport
 
@@ -48,7 +47,7 @@ _IDLE_S = 0.005
 _channels = itertools.count()
 
 
-class CanMotorEmulator:
+class CanMotorEmulator(ServiceThread):
     """Motors ``{can_id: model name}`` on one bus, each driving one joint.
 
     Give ``model`` (an MJCF path; a private world is made with ``time_mode`` and
@@ -61,6 +60,8 @@ class CanMotorEmulator:
     for garbage frames. The constructor binds the joints and does no I/O; ``start()``
     opens the transport and starts the thread.
     """
+
+    kind = "CAN"
 
     def __init__(
         self,
@@ -82,6 +83,7 @@ class CanMotorEmulator:
     ) -> None:
         from retriever.sim.dynamixel import ServoPhysics
 
+        super().__init__()
         #: the time source of reply latency and the motors' CAN timeout (docs/design.md §3)
         self._clock: Clock = OS_CLOCK if clock is None else clock
 
@@ -149,9 +151,6 @@ class CanMotorEmulator:
             0,
         )
         self._transport: Transport | None = None
-        self._thread: threading.Thread | None = None
-        self._stopping = False
-        self._failure: BaseException | None = None
 
     # -- lifecycle ------------------------------------------------------------------
 
@@ -168,9 +167,7 @@ class CanMotorEmulator:
 
         return bus_config(self.connect)
 
-    def start(self) -> CanMotorEmulator:
-        if self._thread is not None:
-            raise RuntimeError("the emulator was already started")
+    def _open(self) -> str:
         t: Transport
         if self.transport_name == "virtual":
             t = VirtualTransport(self.channel)
@@ -179,48 +176,13 @@ class CanMotorEmulator:
         else:
             t = SlcanTransport()
         self._transport = t
-        self._thread = threading.Thread(
-            target=self._serve, name=f"can-emulator {t.connect}", daemon=True
-        )
-        self._thread.start()
-        return self
+        return f"can-emulator {t.connect}"
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Stop serving and close the transport (idempotent). Raises RuntimeError
-        (once) if the service thread died of an exception."""
-        self._stopping = True
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout)
+    def _close(self) -> None:
         if self._transport is not None:
             self._transport.close()
-        failure, self._failure = self._failure, None
-        if failure is not None:
-            raise RuntimeError("the CAN emulator's service thread failed") from failure
-
-    def serve_forever(self) -> None:
-        if self._thread is None:
-            raise RuntimeError("call start() first")
-        self._thread.join()
-
-    def __enter__(self) -> CanMotorEmulator:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
     # -- service thread -------------------------------------------------------------
-
-    def _serve(self) -> None:
-        try:
-            self._loop()
-        except BaseException as exc:
-            self._failure = exc
-            raise
 
     def _loop(self) -> None:
         t = self._transport

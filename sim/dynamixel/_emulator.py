@@ -54,13 +54,11 @@ import math
 import os
 import random
 import select
-import threading
 import tty
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import TYPE_CHECKING
 
 from retriever.drivers.dynamixel._control_table import HardwareError, control_table
@@ -82,6 +80,7 @@ from retriever.drivers.dynamixel._protocol import (
 
 from retriever import OS_CLOCK, Clock
 
+from .._service import ServiceThread
 from ._physics import ServoPhysics, TimeMode
 from ._servo import EmulatedServo
 
@@ -125,7 +124,7 @@ class _ReplyFault:
         return self.count > 0 or self.probability > 0.0
 
 
-class DynamixelChainEmulator:
+class DynamixelChainEmulator(ServiceThread):
     """Servos with IDs `ids` on one bus, each driving one hinge joint of a MuJoCo model.
 
     Give either `model` (an MJCF path or `MjModel`; a private `ServoPhysics` is made
@@ -138,6 +137,8 @@ class DynamixelChainEmulator:
     The constructor does no I/O; `start()` opens the pty and starts the thread.
     Fault-injection and inspection methods may be called from any thread.
     """
+
+    kind = "Dynamixel"
 
     def __init__(
         self,
@@ -154,6 +155,7 @@ class DynamixelChainEmulator:
         seed: int = 0,
         clock: Clock | None = None,
     ) -> None:
+        super().__init__()
         if (model is None) == (physics is None):
             raise ValueError("give exactly one of model= (an MJCF path) or physics=")
         if clock is not None and not isinstance(clock, Clock):
@@ -245,10 +247,7 @@ class DynamixelChainEmulator:
         self._port: str | None = None
         self._wake_r: int | None = None
         self._wake_w: int | None = None
-        self._thread: threading.Thread | None = None
-        self._stopping = False
         self._unplug = False
-        self._failure: BaseException | None = None
         self._last_rx = 0.0
 
     # -- lifecycle ------------------------------------------------------------------
@@ -261,10 +260,6 @@ class DynamixelChainEmulator:
         return self._port
 
     @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    @property
     def ids(self) -> tuple[int, ...]:
         """The IDs the servos were created with (a WRITE to ID changes the live one)."""
         return self._initial_ids
@@ -274,9 +269,7 @@ class DynamixelChainEmulator:
         with self._lock:
             return tuple(s.id for s in self._servos)
 
-    def start(self) -> DynamixelChainEmulator:
-        if self._thread is not None:
-            raise RuntimeError("the emulator was already started")
+    def _open(self) -> str:
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
@@ -284,43 +277,10 @@ class DynamixelChainEmulator:
         self._port = os.ttyname(slave)
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
-        self._thread = threading.Thread(
-            target=self._serve, name=f"dynamixel-emulator {self._port}", daemon=True
-        )
-        self._thread.start()
-        return self
+        return f"dynamixel-emulator {self._port}"
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Stop serving and close the pty (idempotent).
-
-        Raises RuntimeError (once) if the service thread died of an exception, so a
-        bug in the emulator cannot pass for a communication fault.
-        """
-        self._stopping = True
-        self._wake()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout)
+    def _close(self) -> None:
         self._close_fds()
-        failure, self._failure = self._failure, None
-        if failure is not None:
-            raise RuntimeError("the Dynamixel emulator's service thread failed") from failure
-
-    def serve_forever(self) -> None:
-        """Block until the service thread ends (after `stop()` or `unplug()`)."""
-        if self._thread is None:
-            raise RuntimeError("call start() first")
-        self._thread.join()
-
-    def __enter__(self) -> DynamixelChainEmulator:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
     def _wake(self) -> None:
         if self._wake_w is not None:
@@ -337,13 +297,6 @@ class DynamixelChainEmulator:
 
     # -- service thread -------------------------------------------------------------
 
-    def _serve(self) -> None:
-        try:
-            self._serve_loop()
-        except BaseException as exc:
-            self._failure = exc
-            raise
-
     def _now(self) -> float:
         """The emulator's time, s (its clock)."""
         return self.clock.now_ns() / 1e9
@@ -352,7 +305,7 @@ class DynamixelChainEmulator:
         """A virtual clock that a sleeper moves forward (``VirtualClock(autojump=True)``)."""
         return self.clock.virtual and bool(getattr(self.clock, "autojump", False))
 
-    def _serve_loop(self) -> None:
+    def _loop(self) -> None:
         assert self._master is not None and self._wake_r is not None
         master, wake = self._master, self._wake_r
         while not self._stopping and not self._unplug:
@@ -706,8 +659,7 @@ class DynamixelChainEmulator:
         """Pull the adapter: the pty is closed, the client's port fails, serving ends."""
         self._unplug = True
         self._wake()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(5.0)
+        self._join(5.0)
         self._close_fds()
 
     def clear_faults(self) -> None:
