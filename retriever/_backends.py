@@ -55,6 +55,7 @@ class Backend(Protocol):
 BACKENDS: dict[str, str] = {
     "sim": "retriever._sim:run_sim",
     "trio": "retriever._live:run_trio",
+    "dora": "retriever._dora:run_dora",
 }
 
 

@@ -432,9 +432,10 @@ class Engine:
                 self.supervisor.register_actuator(rt.flow)  # type: ignore[arg-type]
             rt.ctx.report = self._fault_reporter(rt)
 
-    def start(self) -> None:
-        """Seed and reset every flow (before the first step)."""
-        for rt in self.rt_list:
+    def start(self, flows: list[FlowRT] | None = None) -> None:
+        """Seed and reset every flow (before the first step); ``flows``: only these
+        (a dora node runs a subset of the program's flows, docs/dora.md)."""
+        for rt in self.rt_list if flows is None else flows:
             rt.latency_rng = seed_flow(rt.flow, self.seed)
             rt.flow.reset()
         self.start_wall = time_ns()

@@ -8,9 +8,11 @@ of a function returning one).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Any, NoReturn, TextIO
 
+from .._errors import ConfigError
 from ._common import EXIT_FAILED, EXIT_FAULTED, EXIT_INTERRUPTED, EXIT_OK, fmt_t, plural, seconds
 
 __all__ = ["add_commands", "cmd_check", "cmd_run"]
@@ -65,6 +67,10 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     args.doing = f"while loading the program {args.program}"
     pipe = load_program(args.program)
     args.doing = f"while running {args.program}"
+    if args.deploy is not None:  # the dora backend reads its deployment from here
+        if args.backend != "dora":
+            raise ConfigError(f"run: --deploy is for --backend dora, not {args.backend!r}")
+        os.environ["RETRIEVER_DORA_DEPLOY"] = args.deploy
     res = pipe.run(backend=args.backend, until=args.until, log=args.log, seed=args.seed)
     text = res.summary()
     stopped = res.stats.get("stopped_by")
@@ -93,7 +99,11 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
 
 
 #: What each built-in backend is, for ``run --help``.
-_BACKEND_TEXT = {"sim": "virtual time, deterministic", "trio": "live, wall-clock time"}
+_BACKEND_TEXT = {
+    "sim": "virtual time, deterministic",
+    "trio": "live, wall-clock time",
+    "dora": "live, one dora-rs node per flow or group, across machines",
+}
 
 
 def _backends_text() -> str:
@@ -157,5 +167,6 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--backend", default="sim", help="sim (default), trio, or an installed one")
     p.add_argument("--seed", type=int, default=0, help="seed of every flow's self.rng (default 0)")
     p.add_argument("--log", default=None, help="write an MCAP field log to this path")
+    p.add_argument("--deploy", default=None, help="dora only: the deployment TOML (docs/dora.md)")
     p.set_defaults(fn=cmd_run, error_exit=EXIT_FAILED, code_exit=EXIT_FAILED)
     setattr(p, "error", _exit_1(p))  # noqa: B010 - argparse calls self.error

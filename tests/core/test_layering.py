@@ -148,6 +148,7 @@ BACKENDS = {
     "sim": {"_sim"},
     "live": {"_live", "_rtproc", "_realtime"},  # trio, the realtime thread and process
     "replay": {"_replay"},
+    "dora": {"_dora", "_dora_node"},  # the launcher and the node program
 }
 ENGINE = {"_engine", "_simfast", "_edges", "_records", "_runtime", "_flow", "_sync"}
 PKG = ROOT / "retriever"
