@@ -16,12 +16,13 @@ does not, so a missing ``mcap`` shows up as :class:`LogUnavailableError` (an
 
 from ._deps import LogUnavailableError
 from ._format import FORMAT_VERSION
-from ._reader import LoggedMessage, LogReader
+from ._reader import DamagedRange, LoggedMessage, LogReader
 from ._reader import open as open  # shadows the builtin on purpose: retriever.log.open(path)
 from ._writer import LogWriter
 
 __all__ = [
     "FORMAT_VERSION",
+    "DamagedRange",
     "LogReader",
     "LogUnavailableError",
     "LogWriter",

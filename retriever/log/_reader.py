@@ -22,6 +22,13 @@ Guarantees:
 
 Not guaranteed: in a truncated log a changed length field of the last records can look
 like the end of the file, so fewer records read back (never different ones).
+
+``open(path, salvage=True)`` reads past damage in the data section instead of raising:
+a chunk that fails its CRC (or cannot be decompressed or parsed) is skipped, and after a
+damaged record header reading resumes at the next chunk that checks out. What was
+skipped is in ``reader.damaged`` (:class:`DamagedRange`: byte range, why, the chunk's
+time range when its header was readable, and the MCAP messages per topic its message
+index listed). ``retriever log recover`` writes such a log out as a complete file.
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ import zlib
 from collections import OrderedDict
 from collections.abc import Collection, Iterator, Mapping
 from functools import cached_property
-from typing import IO, Any, cast
+from typing import IO, Any, NamedTuple, cast
 
 import msgpack
 
@@ -48,7 +55,7 @@ from .._records import MICRO_MAX, Drop, Fault, Message, StepRecord, is_exact_row
 from . import _format as fmt
 from ._deps import LogUnavailableError, require_mcap
 
-__all__ = ["LogReader", "LoggedMessage", "open"]
+__all__ = ["DamagedRange", "LogReader", "LoggedMessage", "open"]
 
 MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")
@@ -76,6 +83,28 @@ _SUMMARY_OPS = {
     _METADATA_INDEX,
     _SUMMARY_OFFSET,
 }
+
+
+_RECOVER_HINT = (
+    "`retriever log recover LOG -o FIXED` rewrites the log without the damaged part, and "
+    "retriever.log.open(path, salvage=True) reads past it"
+)
+
+
+class DamagedRange(NamedTuple):
+    """Bytes ``[start, end)`` of a log that ``open(..., salvage=True)`` skipped.
+
+    ``why`` says what failed; ``log_time`` is the ``(first, last)`` MCAP log time (tag
+    time, ns) of the skipped chunk when its header was readable, else None; ``lost``
+    counts the MCAP messages per topic that the message index after the chunk listed
+    (empty when there was none; on ``/retriever/steps`` one MCAP message is a batch).
+    """
+
+    start: int
+    end: int
+    why: str
+    log_time: tuple[int, int] | None
+    lost: dict[str, int]
 
 
 class LoggedMessage(Message):
@@ -259,8 +288,15 @@ def _tag_key(tag: Any) -> int:
 class _Scan:
     """One pass over the file: validates every record and builds the index."""
 
-    def __init__(self, src: _Source, f: IO[bytes], size: int, mcap: Any) -> None:
+    def __init__(
+        self, src: _Source, f: IO[bytes], size: int, mcap: Any, salvage: bool = False
+    ) -> None:
         self.src = src
+        self.salvage = salvage
+        self.damaged: list[DamagedRange] = []
+        self.cut_at: int | None = None  # where a truncated log's complete records end
+        self.loose: list[tuple[int, int]] = []  # messages outside chunks: (offset, length)
+        self.lost_index = False  # the message indexes after a skipped chunk: tallied
         self.name = src.name
         self.f = f
         self.size = size
@@ -328,6 +364,15 @@ class _Scan:
                 break
             opcode, length = _HEAD.unpack(head)
             body_at = pos + 9
+            if length > size - body_at and self.salvage and phase == "data":
+                pos = self._resync(
+                    pos,
+                    f"a record (opcode 0x{opcode:02x}) of {length} bytes "
+                    f"with {size - body_at} left",
+                )
+                if pos < 0:
+                    break
+                continue
             if length > size - body_at:
                 self._eof(
                     phase,
@@ -362,12 +407,24 @@ class _Scan:
                 else:
                     phase = self._data_record(phase, opcode, body, pos)
                     self.crc = zlib.crc32(body, zlib.crc32(head, self.crc))
-            except LogError:
-                raise
             except Exception as e:
-                raise self.corrupt(
-                    pos, f"cannot read record opcode 0x{opcode:02x}: {type(e).__name__}: {e}"
-                ) from e
+                if phase == "summary" and self.salvage:
+                    break  # the summary is rebuilt from the data; nothing in it is lost
+                if phase != "data" or isinstance(e, LogUnavailableError | LogVersionError):
+                    if isinstance(e, LogError):
+                        raise
+                    raise self.corrupt(
+                        pos, f"cannot read record opcode 0x{opcode:02x}: {type(e).__name__}: {e}"
+                    ) from e
+                why = str(e) if isinstance(e, LogError) else f"{type(e).__name__}: {e}"
+                if self.salvage:
+                    pos = self._resync(pos, f"a record (opcode 0x{opcode:02x}) fails: {why}")
+                    if pos < 0:
+                        break
+                    continue
+                if not isinstance(e, LogError):
+                    why = str(self.corrupt(pos, f"cannot read record opcode 0x{opcode:02x}: {why}"))
+                raise LogError(f"{why}; {_RECOVER_HINT}") from e
             pos = body_at + length
         if phase in ("header", "metadata"):
             raise self.truncated_header(pos)
@@ -383,9 +440,61 @@ class _Scan:
     def _eof(self, phase: str, pos: int, at: int, where: str) -> None:
         if phase in ("header", "metadata"):
             raise self.truncated_header(at)
-        if self.complete:
+        if self.complete and not self.salvage:
             raise self.corrupt(pos, f"unexpected end of file {where}")
         self.truncated = True
+        self.cut_at = pos
+
+    def _resync(self, pos: int, why: str) -> int:
+        """Salvage: the offset of the next chunk after ``pos`` that passes its CRC (its
+        header consistent, its records decompressing to the stated size), recording
+        ``[pos, that)`` as damaged; -1 (and the rest of the file damaged) if none."""
+        f, size = self.f, self.size
+        at = pos + 1
+        block = 4 << 20
+        while at < size - 9:
+            f.seek(at)
+            buf = f.read(block + 9)
+            i = buf.find(b"\x06")
+            while 0 <= i < len(buf) - 9 + 1 and at + i < size - 9:
+                c = at + i
+                (length,) = struct.unpack_from("<Q", buf, i + 1) if i + 9 <= len(buf) else (0,)
+                if _CHUNK_HEAD.size + 8 <= length <= size - c - 9 and self._chunk_ok(c, length):
+                    self.damaged.append(DamagedRange(pos, c, why, None, {}))
+                    self.lost_index = False
+                    self.f.seek(c)
+                    return c
+                i = buf.find(b"\x06", i + 1)
+            at += block
+        self.damaged.append(DamagedRange(pos, size, why, None, {}))
+        self.truncated = True
+        return -1
+
+    def _chunk_ok(self, c: int, length: int) -> bool:
+        """A chunk record at ``c`` whose fields agree and whose CRC (nonzero) checks."""
+        self.f.seek(c + 9)
+        head = self.f.read(min(length, _CHUNK_HEAD.size + 16))
+        if len(head) < _CHUNK_HEAD.size + 8:
+            return False
+        _t0, _t1, usize, crc, n = _CHUNK_HEAD.unpack_from(head)
+        if crc == 0 or n > 4 or usize > _MAX_CHUNK or len(head) < _CHUNK_HEAD.size + n + 8:
+            return False
+        comp = bytes(head[_CHUNK_HEAD.size : _CHUNK_HEAD.size + n])
+        if comp not in (b"", b"lz4", b"zstd"):
+            return False
+        (rlen,) = struct.unpack_from("<Q", head, _CHUNK_HEAD.size + n)
+        data_at = _CHUNK_HEAD.size + n + 8
+        if data_at + rlen != length:
+            return False
+        self.f.seek(c + 9 + data_at)
+        chunk = _Chunk(c, c + 9 + data_at, rlen, comp.decode(), usize, crc)
+        try:
+            _decompress(self.name, chunk, self.f.read(rlen))
+        except LogUnavailableError:
+            raise
+        except Exception:
+            return False  # not a chunk after all: keep looking
+        return True
 
     def _stream(self, data: Buffer) -> Any:
         return self.data_stream.ReadDataStream(io.BytesIO(data))
@@ -437,7 +546,11 @@ class _Scan:
             raise self.corrupt(pos, f"unexpected record opcode 0x{opcode:02x} in the data section")
         if opcode != _MESSAGE_INDEX and self.expect_index:
             self.expect_index = {}  # message indexes are optional; wrong ones are not
-        if opcode == _CHUNK:
+        if opcode != _MESSAGE_INDEX:
+            self.lost_index = False
+        if opcode == _MESSAGE_INDEX and self.salvage:
+            self._salvage_index(self._parse(opcode, body, pos))
+        elif opcode == _CHUNK:
             self._chunk(body, pos)
         elif opcode == _MESSAGE_INDEX:
             rec = self._parse(opcode, body, pos)
@@ -453,9 +566,21 @@ class _Scan:
             self.n_mcap_messages += 1
             at = pos + 9
             self._message(ch, log_time, pub, body[22:], -1, at + 22, at + len(body))
+            self.loose.append((pos, 9 + len(body)))
         else:  # attachments and other metadata: checked, not used
             self._parse(opcode, body, pos)
         return "data"
+
+    def _salvage_index(self, rec: Any) -> None:
+        """Salvage: a message index after a skipped chunk says what the chunk held; one
+        after a good chunk may itself be damaged (it is only checked, never needed)."""
+        if self.lost_index and self.damaged:
+            ch = self.channels.get(rec.channel_id)
+            topic = ch.topic if ch is not None else f"<channel {rec.channel_id}>"
+            lost = self.damaged[-1].lost
+            lost[topic] = lost.get(topic, 0) + len(rec.records)
+        else:
+            self.expect_index.pop(rec.channel_id, None)
 
     def _header_metadata(self, md: dict[str, str], pos: int) -> None:
         crc = md.get(fmt.KEY_METADATA_CRC)
@@ -498,6 +623,66 @@ class _Scan:
         self.kinds[rec.id] = (kind, rec.topic)
 
     def _chunk(self, body: bytes, pos: int) -> None:
+        end = pos + 9 + len(body)
+        t_start, t_end, _size, _crc, n = _CHUNK_HEAD.unpack_from(body)
+        framed = n <= 4 and _CHUNK_HEAD.size + n + 8 <= len(body)
+        if framed:
+            (length,) = struct.unpack_from("<Q", body, _CHUNK_HEAD.size + n)
+            framed = _CHUNK_HEAD.size + n + 8 + length == len(body)
+        if not self.salvage:
+            try:
+                self._chunk_records(body, pos)
+            except LogError as e:
+                where = (
+                    f"the damaged chunk is bytes {pos} to {end}"
+                    if framed
+                    else (f"the damaged record starts at byte {pos}")
+                )
+                raise LogError(f"{e}; {where}") from e
+            return
+        if not framed:
+            raise self.corrupt(pos, "chunk record fields do not agree with its length")
+        saved = self._mark()
+        try:
+            self._chunk_records(body, pos)
+        except LogUnavailableError:
+            raise
+        except LogError as e:
+            self._rollback(saved)
+            why = str(e).removeprefix(f"{self.name}: corrupt at byte offset {pos}: ")
+            self.damaged.append(DamagedRange(pos, end, why, (t_start, t_end), {}))
+            self.lost_index = True
+
+    def _mark(self) -> tuple[Any, ...]:
+        return (
+            len(self.messages),
+            len(self.steps),
+            len(self.faults),
+            len(self.drops),
+            len(self.stats),
+            len(self.inline),
+            len(self.chunks),
+            set(self.exact_batches),
+            self.n_mcap_messages,
+            dict(self.schemas),
+            dict(self.channels),
+            dict(self.kinds),
+        )
+
+    def _rollback(self, saved: tuple[Any, ...]) -> None:
+        (nm, ns, nf, nd, nst, ni, nc, exact, count, schemas, channels, kinds) = saved
+        del self.messages[nm:], self.steps[ns:], self.faults[nf:], self.drops[nd:]
+        del self.stats[nst:], self.inline[ni:]
+        for seg in range(nc, len(self.chunks)):
+            data = self.cache.pop(seg, None)
+            if data is not None:
+                self.cache_bytes -= len(data)
+        del self.chunks[nc:]
+        self.exact_batches, self.n_mcap_messages = exact, count
+        self.schemas, self.channels, self.kinds = schemas, channels, kinds
+        self.expect_index = {}
+
+    def _chunk_records(self, body: bytes, pos: int) -> None:
         # The fixed chunk header is read here rather than with mcap's Chunk.read, which
         # copies the records; chunks can hold hundreds of MB of camera frames.
         t_start, t_end, size, crc, n = _CHUNK_HEAD.unpack_from(body)
@@ -610,7 +795,12 @@ class _Scan:
     def _data_end(self, body: bytes, pos: int) -> None:
         rec = self._parse(_DATA_END, body, pos)
         if rec.data_section_crc != 0 and rec.data_section_crc != self.crc:
-            raise self.corrupt(pos, "data section CRC mismatch")
+            if not self.salvage:
+                raise self.corrupt(pos, "data section CRC mismatch")
+            if not self.damaged:  # every chunk checked out: the change is elsewhere
+                self.damaged.append(
+                    DamagedRange(8, pos, "data section CRC mismatch outside chunks", None, {})
+                )
 
     def _footer(self, body: bytes, pos: int, head: bytes, crc: int, start: int) -> None:
         rec = self._parse(_FOOTER, body, pos)
@@ -625,7 +815,7 @@ class _Scan:
                 self.truncated = True  # cut while writing the trailing magic
             else:
                 raise self.corrupt(end, "bad trailing magic or bytes after the footer")
-        if self.statistics_count is not None:
+        if self.statistics_count is not None and not self.salvage:
             at, count = self.statistics_count
             if count != self.n_mcap_messages:
                 raise self.corrupt(
@@ -640,28 +830,30 @@ class _Scan:
             self.cache_bytes -= len(old)
 
 
-def open(file: str | os.PathLike[str] | IO[bytes]) -> LogReader:
+def open(file: str | os.PathLike[str] | IO[bytes], *, salvage: bool = False) -> LogReader:
     """Open a field log for reading; see :class:`LogReader`.
 
     ``file`` is a path or a binary file object (read from offset 0, and again later for
     payloads: keep it open while using the reader). Raises :class:`~retriever.LogError`
-    for anything that is not a readable Retriever log.
+    for anything that is not a readable Retriever log; for damage in the data section
+    the error names the damaged bytes. ``salvage=True`` skips damaged chunks instead
+    (``reader.damaged`` lists them); a damaged header is still an error.
     """
     mcap = require_mcap()
     src = _Source(file)
     if src.file is not None:
-        scan = _scan(src, src.file, mcap)
+        scan = _scan(src, src.file, mcap, salvage)
     else:
         assert src.path is not None
         with builtins.open(src.path, "rb") as f:
-            scan = _scan(src, f, mcap)
+            scan = _scan(src, f, mcap, salvage)
     return LogReader(src, scan)
 
 
-def _scan(src: _Source, f: IO[bytes], mcap: Any) -> _Scan:
+def _scan(src: _Source, f: IO[bytes], mcap: Any, salvage: bool) -> _Scan:
     size = f.seek(0, os.SEEK_END)
     f.seek(0)
-    scan = _Scan(src, f, size, mcap)
+    scan = _Scan(src, f, size, mcap, salvage)
     scan.run()
     return scan
 
@@ -671,7 +863,9 @@ class LogReader:
 
     Header: ``name`` (the path), ``ir_json``, ``ir`` (the :class:`~retriever.GraphIR`), ``version``,
     ``metadata`` (every header entry except the IR: versions, seed, ...), ``truncated``
-    (True when the log was cut short and read back up to its last complete record).
+    (True when the log was cut short and read back up to its last complete record),
+    ``cut_at`` (where a truncated log's last complete record ends, else None),
+    ``damaged`` (the :class:`DamagedRange` list ``open(..., salvage=True)`` skipped).
 
     Records: :meth:`steps` (tag order), :meth:`step_count`, :meth:`messages`,
     :meth:`message`, :meth:`message_index`, :meth:`faults`, :meth:`drops`, :meth:`stats`,
@@ -691,6 +885,12 @@ class LogReader:
         self._metadata = md
         self.version: str = md[fmt.KEY_VERSION]
         self.truncated: bool = scan.truncated
+        self.cut_at: int | None = scan.cut_at if scan.truncated else None
+        self.damaged: list[DamagedRange] = list(scan.damaged)
+        self.size: int = scan.size
+        self._loose = scan.loose
+        self._schemas = scan.schemas
+        self._channels = scan.channels
         self.library: str = scan.library
         self._chunks = scan.chunks
         self._inline = scan.inline
