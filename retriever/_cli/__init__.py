@@ -6,12 +6,14 @@
     retriever replay LOG [--flows a,b] [--swap flow=pkg.mod:Class] [--until T]
                          [--program PROGRAM] [--trust-log] [--progress]
     retriever log info|timeline|export LOG  inspect a field log
+    retriever log recover LOG -o FIXED      rewrite a crashed/damaged log as a complete one
 
 PROGRAM is ``file.py``, ``package.module`` or either with ``:name`` of a Pipeline (or
 of a function returning one).
 
 Exit status (the ``EXIT_*`` constants): 0 success; 1 ``check`` found errors, ``replay``
-found divergences, or ``run`` failed (a bad program or argument, a step raised); 2 the
+found divergences, ``run`` failed (a bad program or argument, a step raised), or
+``log recover`` skipped damaged chunks; 2 the
 program, the log or an argument is unusable (``check``, ``replay``, ``log``; also a
 usage error argparse reports, and ``retriever`` with no command, which prints the
 help); 3 ``run`` ended with a latched safety fault; 4 ``replay`` refused code the log
@@ -36,7 +38,7 @@ from typing import Any, TextIO
 from .. import __version__
 from .._errors import ConfigError, GraphError, RetrieverError
 from .._logprogram import LogCodeRefused
-from . import _export, _info, _program, _replay, _timeline
+from . import _export, _info, _program, _recover, _replay, _timeline
 from ._common import (
     EXIT_CODE_RAISED,
     EXIT_FAILED,
@@ -65,9 +67,11 @@ __all__ = [
 def add_log_commands(sub: Any) -> None:
     """Add ``replay`` and ``log {info,timeline,export}`` to the CLI's subparsers."""
     _replay.add_command(sub)
-    log = sub.add_parser("log", help="inspect a field log: info, timeline, export")
-    lsub = log.add_subparsers(dest="log_cmd", required=True, metavar="{info,timeline,export}")
-    for module in (_info, _timeline, _export):
+    log = sub.add_parser("log", help="inspect a field log: info, timeline, export, recover")
+    lsub = log.add_subparsers(
+        dest="log_cmd", required=True, metavar="{info,timeline,export,recover}"
+    )
+    for module in (_info, _timeline, _export, _recover):
         module.add_command(lsub)
 
 

@@ -441,7 +441,10 @@ class _Scan:
         if phase in ("header", "metadata"):
             raise self.truncated_header(at)
         if self.complete and not self.salvage:
-            raise self.corrupt(pos, f"unexpected end of file {where}")
+            hint = f" (the damaged record starts at byte {pos}); {_RECOVER_HINT}"
+            raise self.corrupt(
+                pos, f"unexpected end of file {where}{hint if phase == 'data' else ''}"
+            )
         self.truncated = True
         self.cut_at = pos
 

@@ -1,0 +1,199 @@
+"""`retriever log recover` and `open(salvage=True)`: SIGKILLed runs come back as complete
+MCAP files that the mcap library's seeking reader opens and that replay with 0
+divergences; a damaged middle chunk is skipped, named in the report, and nothing else
+is lost."""
+
+from __future__ import annotations
+
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+
+import retriever.log as rlog
+from retriever._errors import LogError
+from retriever.log._recover import recover
+
+CHILD = Path(__file__).with_name("recover_child.py")
+KILLS = 20
+pytestmark = pytest.mark.timeout(120)
+
+
+def run_and_kill(path: Path, delay: float, env: dict[str, str]) -> None:
+    """Start a logging sim run; kill -9 it ``delay`` s after its log passes 12 KB."""
+    p = subprocess.Popen(
+        [sys.executable, str(CHILD), str(path)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (path.exists() and path.stat().st_size > 12_000):
+            if p.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"the run ended early: {p.stderr.read()!r}")  # type: ignore[union-attr]
+            threading.Event().wait(0.01)
+        threading.Event().wait(delay)  # the kill moment is what's randomized
+        p.send_signal(signal.SIGKILL)
+        p.wait(30)
+        assert p.returncode == -signal.SIGKILL
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        if p.stderr is not None:
+            p.stderr.close()
+
+
+def mcap_read(path: Path) -> tuple[int, int]:
+    """(messages the seeking reader yields, the count in its summary statistics)."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.chunk_indexes
+        n = sum(1 for _ in reader.iter_messages())
+        return n, summary.statistics.message_count
+
+
+@pytest.mark.timeout(120)
+def test_recovered_crashed_logs_open_in_make_reader_and_replay_exactly(
+    tmp_path: Path, child_env: dict[str, str], cli: Any
+) -> None:
+    rng = random.Random(16)
+    plans = [(tmp_path / f"crash{i}.mcap", rng.uniform(0.0, 0.4)) for i in range(KILLS)]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        list(pool.map(lambda plan: run_and_kill(*plan, child_env), plans))
+    assert len({p.stat().st_size for p, _ in plans}) == KILLS  # killed at different points
+    for i, (path, _) in enumerate(plans):
+        with pytest.raises(Exception):  # noqa: B017, PT011 - whatever mcap raises
+            mcap_read(path)  # the crashed file: no summary
+        crashed = rlog.open(path)
+        assert crashed.truncated
+        fixed = tmp_path / f"fixed{i}.mcap"
+        code, text = cli("log", "recover", str(path), "-o", str(fixed))
+        assert code == 0, text
+        assert "crashed log: bytes" in text and "every complete record was kept" in text
+        n, count = mcap_read(fixed)
+        assert n == count > 0
+        r = rlog.open(fixed)
+        assert not r.truncated and not r.damaged
+        assert r.step_count() == crashed.step_count() > 0
+        assert [m.id for m in r.messages(values=False)] == [
+            m.id for m in crashed.messages(values=False)
+        ]
+        assert r.metadata["recovered"].startswith("crashed: cut at byte")
+        code, text = cli("replay", str(fixed))
+        assert code == 0 and ", 0 divergences\n" in text, text
+
+
+@pytest.fixture(scope="module")
+def clean_log(prog: Any, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("recover") / "clean.mcap"
+    pipe = prog.build()
+    pipe.run(until=5.0, seed=3, log=str(path), events=prog.EVENTS, log_options={"chunk_size": 4096})
+    return path
+
+
+def damage_middle_chunk(src: Path, dst: Path) -> tuple[int, int, Any]:
+    """Flip one bit inside the middle chunk's records; its (start, end, chunk)."""
+    r = rlog.open(src)
+    chunks = r._chunks
+    c = chunks[len(chunks) // 2]
+    data = bytearray(src.read_bytes())
+    data[c.offset + c.length // 2] ^= 0x04
+    dst.write_bytes(bytes(data))
+    return c.record_offset, c.offset + c.length, c
+
+
+def test_a_damaged_middle_chunk_is_named_and_everything_else_is_kept(
+    clean_log: Path, tmp_path: Path, cli: Any
+) -> None:
+    bad = tmp_path / "bad.mcap"
+    start, end, chunk = damage_middle_chunk(clean_log, bad)
+    with pytest.raises(LogError) as e:
+        rlog.open(bad)
+    msg = str(e.value)
+    assert f"corrupt at byte offset {start}" in msg
+    assert f"the damaged chunk is bytes {start} to {end}" in msg
+    assert "retriever log recover" in msg and "salvage=True" in msg
+
+    clean = rlog.open(clean_log)
+    salvaged = rlog.open(bad, salvage=True)
+    (d,) = salvaged.damaged
+    assert (d.start, d.end) == (start, end) and d.log_time is not None
+    # Every record outside the damaged chunk is there, exactly.
+    lost_ids = {m.id for m in clean.messages(values=False)} - {
+        m.id for m in salvaged.messages(values=False)
+    }
+    assert sum(d.lost.values()) == len(lost_ids) + (clean.step_count() - salvaged.step_count() > 0)
+    for m in salvaged.messages():
+        assert m.id not in lost_ids
+        ref = clean.message(m.id)
+        assert (m.tag, m.t_ns, m.wall_ns) == (ref.tag, ref.t_ns, ref.wall_ns)
+    kept = {(s.flow, s.tick): s.trace_key() for s in salvaged.steps()}
+    assert all(
+        kept[(s.flow, s.tick)] == s.trace_key() for s in clean.steps() if (s.flow, s.tick) in kept
+    )
+    # The lost messages' tags lie in the damaged chunk's time range.
+    lo, hi = d.log_time
+    assert lost_ids and all(lo <= clean.message(i).tag[0] <= hi for i in lost_ids)
+
+    fixed = tmp_path / "fixed.mcap"
+    code, text = cli("log", "recover", str(bad), "-o", str(fixed))
+    assert code == 1, text
+    assert f"damaged bytes {start}-{end}" in text
+    assert f"tags {lo / 1e9:.9g} s to {hi / 1e9:.9g} s" in text
+    by_stream: dict[str, list[int]] = {}
+    for i in lost_ids:
+        stream, seq = i.split("#")
+        by_stream.setdefault(stream, []).append(int(seq))
+    for stream, seqs in by_stream.items():
+        assert f"lost stream {stream}: {len(seqs)} (seq {min(seqs)}-{max(seqs)})" in text
+    n, count = mcap_read(fixed)
+    assert n == count
+    r = rlog.open(fixed)
+    assert r.step_count() == salvaged.step_count()
+    assert sorted(m.id for m in r.messages(values=False)) == sorted(
+        m.id for m in salvaged.messages(values=False)
+    )
+
+
+def test_a_damaged_record_header_resyncs_at_the_next_chunk(clean_log: Path, tmp_path: Path) -> None:
+    r = rlog.open(clean_log)
+    c = r._chunks[len(r._chunks) // 3]
+    nxt = r._chunks[len(r._chunks) // 3 + 1]
+    data = bytearray(clean_log.read_bytes())
+    data[c.record_offset + 5] ^= 0x80  # the chunk record's length field: framing lost
+    bad = tmp_path / "framing.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(LogError, match="retriever log recover"):
+        rlog.open(bad)
+    s = rlog.open(bad, salvage=True)
+    (d,) = s.damaged
+    assert d.start == c.record_offset and d.end == nxt.record_offset
+    assert len(s._chunks) == len(r._chunks) - 1
+    assert s.step_count() <= r.step_count() and len(s._msgs) < len(r._msgs)
+
+
+def test_recover_refuses_to_overwrite_its_source_and_bad_headers(
+    clean_log: Path, tmp_path: Path, cli: Any
+) -> None:
+    code, _ = cli("log", "recover", str(clean_log), "-o", str(clean_log))
+    assert code == 2
+    bad = tmp_path / "header.mcap"
+    data = bytearray(clean_log.read_bytes())
+    data[30] ^= 0x01
+    bad.write_bytes(bytes(data))
+    code, _ = cli("log", "recover", str(bad), "-o", str(tmp_path / "x.mcap"))
+    assert code == 2
+    code, text = cli("log", "recover", str(clean_log), "-o", str(tmp_path / "same.mcap"))
+    assert code == 0 and "no damaged chunks" in text and "crashed" not in text
