@@ -16,11 +16,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 import retriever.log as rlog
 from retriever._errors import LogError
-from retriever.log._recover import recover
 
 CHILD = Path(__file__).with_name("recover_child.py")
 KILLS = 20
@@ -74,7 +74,7 @@ def test_recovered_crashed_logs_open_in_make_reader_and_replay_exactly(
         list(pool.map(lambda plan: run_and_kill(*plan, child_env), plans))
     assert len({p.stat().st_size for p, _ in plans}) == KILLS  # killed at different points
     for i, (path, _) in enumerate(plans):
-        with pytest.raises(Exception):  # noqa: B017, PT011 - whatever mcap raises
+        with pytest.raises(McapError):
             mcap_read(path)  # the crashed file: no summary
         crashed = rlog.open(path)
         assert crashed.truncated
@@ -118,7 +118,7 @@ def test_a_damaged_middle_chunk_is_named_and_everything_else_is_kept(
     clean_log: Path, tmp_path: Path, cli: Any
 ) -> None:
     bad = tmp_path / "bad.mcap"
-    start, end, chunk = damage_middle_chunk(clean_log, bad)
+    start, end, _ = damage_middle_chunk(clean_log, bad)
     with pytest.raises(LogError) as e:
         rlog.open(bad)
     msg = str(e.value)
