@@ -704,10 +704,13 @@ def run_trio(
     log_options: dict[str, Any] | None,
     max_wait: float | None = None,
     clock: Clock | None = None,
+    viewer: Any = None,
 ) -> RunResult:
     """Backend entry point for ``backend="trio"``. ``clock``: the time source
     (default :data:`~retriever.OS_CLOCK`; a :class:`~retriever.VirtualClock` runs the
-    live backend in virtual time, see :func:`_trio_clock`)."""
+    live backend in virtual time, see :func:`_trio_clock`). ``viewer``: an object
+    whose ``attach(engine)`` adds itself to the engine's ``taps`` (e.g.
+    :class:`retriever.log.LiveViewer`); the caller closes it."""
     trio = require("trio", what="the trio backend", extra="trio")
     if semantics != "snapshot":
         raise ConfigError("run: the trio backend implements semantics='snapshot' only")
@@ -723,6 +726,13 @@ def run_trio(
             max_wait=max_wait,
             clock=clock,
         )
+        if viewer is not None:
+            if live.procs:  # its threads would exist before the fork
+                raise ConfigError(
+                    "run: a live viewer cannot serve a run with realtime='process' flows "
+                    f"({', '.join(p.rt.name for p in live.procs)})"
+                )
+            viewer.attach(live.engine)
         live.start_processes()  # fork before the log writer starts its thread
         if log is not None:
             writer = open_log(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 import threading
 from dataclasses import dataclass
@@ -186,6 +187,7 @@ class Pipeline:
         log_options: dict[str, Any] | None = None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        viewer: Any = None,
     ) -> RunResult:
         """Run the program until logical time ``until`` (s, half-open: every tick with
         time < until runs). See docs/design.md §5 for the backends.
@@ -196,13 +198,22 @@ class Pipeline:
         with them marked late (default: half the consumer's period, at most 50 ms);
         ``clock`` (live only): the time source, :data:`~retriever.OS_CLOCK` by default — a
         :class:`~retriever.VirtualClock` runs a live backend in virtual time (tests).
-        The sim backend is virtual time by construction and takes no clock."""
+        The sim backend is virtual time by construction and takes no clock.
+        ``viewer`` (live only): a :class:`retriever.log.LiveViewer` serving the run to
+        Foxglove (docs/foxglove.md)."""
         from ._backends import get_backend
 
         runner = get_backend(backend)
         ir = self.compile()
         if log is not None:  # replay finds program files relative to the log, too
             ir = ir.with_log_dir(os.path.dirname(os.path.abspath(log)))
+        extra: dict[str, Any] = {}
+        if viewer is not None:
+            if "viewer" not in inspect.signature(runner).parameters:
+                raise ConfigError(
+                    f"run: backend {backend!r} cannot serve a live viewer; use backend='trio'"
+                )
+            extra["viewer"] = viewer
         return runner(
             self,
             ir,
@@ -215,6 +226,7 @@ class Pipeline:
             log_options=log_options,
             max_wait=max_wait,
             clock=clock,
+            **extra,
         )
 
     def __repr__(self) -> str:

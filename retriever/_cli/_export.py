@@ -1,5 +1,6 @@
 """``retriever log export LOG --stream S``: one stream, or the step, fault or drop
-records, as csv or jsonl (docs/replay.md §6). Runs no code the log names."""
+records, as csv or jsonl (docs/replay.md §6); ``--format foxglove -o VIEW.mcap``: the
+whole log as an MCAP Foxglove shows (docs/foxglove.md). Runs no code the log names."""
 
 from __future__ import annotations
 
@@ -199,7 +200,40 @@ def _records(
     return jrows, crows
 
 
+def _export_foxglove(args: argparse.Namespace, out: TextIO) -> int:
+    from ..log._foxglove import export_foxglove
+
+    if args.stream is not None or args.start is not None or args.end is not None:
+        raise ConfigError("--format foxglove exports the whole log: drop --stream/--from/--to")
+    if args.output in (None, "-"):
+        raise ConfigError("--format foxglove writes an MCAP file: give it with -o VIEW.mcap")
+    if os.path.exists(args.output) and os.path.samefile(args.output, args.log):
+        raise ConfigError(f"-o {args.output} is the log being exported; write elsewhere")
+    reader = open_log(args.log)
+    err = sys.stderr
+    total = reader.step_count() + sum(1 for _ in reader.messages(values=False))
+
+    def progress(n: int) -> None:
+        if err.isatty():
+            err.write(f"\rexport {n}/{total} records")
+            err.flush()
+
+    counts = export_foxglove(reader, args.output, progress=progress)
+    if err.isatty():
+        err.write("\n")
+    out.write(f"wrote {sum(counts.values())} messages on {len(counts)} topics to {args.output}\n")
+    for topic, n in counts.items():
+        out.write(f"  {topic}: {n}\n")
+    return 0
+
+
 def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
+    if args.format == "foxglove":
+        return _export_foxglove(args, out)
+    if args.stream is None:
+        raise ConfigError(
+            "--stream is required for csv and jsonl (a stream, or steps, faults, drops)"
+        )
     reader = open_log(args.log)
     jrows, crows = _records(reader, args.stream, ns(args.start), ns(args.end))
     dest: TextIO
@@ -244,12 +278,21 @@ def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
 
 def add_command(lsub: Any) -> None:
     """Add ``export`` to the ``log`` subcommands."""
-    p = lsub.add_parser("export", help="write one stream (or the step records) as csv/jsonl")
+    p = lsub.add_parser(
+        "export",
+        help="write one stream (or the step records) as csv/jsonl, or the log for Foxglove",
+    )
     p.add_argument("log", metavar="LOG")
     p.add_argument(
-        "--stream", required=True, help="a stream ('flow.output'), or steps, faults, drops"
+        "--stream", default=None, help="a stream ('flow.output'), or steps, faults, drops"
     )
-    p.add_argument("--format", choices=("csv", "jsonl"), default="jsonl")
+    p.add_argument(
+        "--format",
+        choices=("csv", "jsonl", "foxglove"),
+        default="jsonl",
+        help="csv, jsonl (one --stream), or foxglove (the whole log as an MCAP Foxglove "
+        "shows: images, plots, step records, faults; needs -o)",
+    )
     p.add_argument("-o", "--output", default=None, help="output file (default: stdout)")
     p.add_argument(
         "--from", dest="start", type=seconds, default=None, metavar="T", help="from tag time (s)"

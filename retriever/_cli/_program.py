@@ -65,7 +65,26 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     args.doing = f"while loading the program {args.program}"
     pipe = load_program(args.program)
     args.doing = f"while running {args.program}"
-    res = pipe.run(backend=args.backend, until=args.until, log=args.log, seed=args.seed)
+    viewer = None
+    if args.foxglove is not None:
+        from ..log._foxglove import LiveViewer
+
+        host, port = args.foxglove
+        viewer = LiveViewer(host, port)
+        print(f"foxglove: serving the run on {viewer.url()}", file=sys.stderr)
+    try:
+        res = pipe.run(
+            backend=args.backend, until=args.until, log=args.log, seed=args.seed, viewer=viewer
+        )
+    finally:
+        if viewer is not None:
+            viewer.close()
+            if viewer.dropped:
+                print(
+                    f"foxglove: the viewer fell behind and skipped {viewer.dropped} of "
+                    f"{viewer.dropped + viewer.sent} messages (the log has them all)",
+                    file=sys.stderr,
+                )
     text = res.summary()
     stopped = res.stats.get("stopped_by")
     if stopped:
@@ -125,6 +144,20 @@ run; 130 interrupted (SIGINT or SIGTERM; the summary says "interrupted at T s").
 """
 
 
+def _host_port(text: str) -> tuple[str, int]:
+    """Argument type: ``HOST:PORT``, ``:PORT`` or ``PORT`` (host 127.0.0.1)."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = "", text
+    try:
+        n = int(port)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT (port 0 to 65535), got {text!r}")
+    return host.strip("[]") or "127.0.0.1", n
+
+
 def _exit_1(parser: argparse.ArgumentParser) -> Any:
     def error(message: str) -> NoReturn:
         parser.print_usage(sys.stderr)
@@ -157,5 +190,15 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--backend", default="sim", help="sim (default), trio, or an installed one")
     p.add_argument("--seed", type=int, default=0, help="seed of every flow's self.rng (default 0)")
     p.add_argument("--log", default=None, help="write an MCAP field log to this path")
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=("127.0.0.1", 8765),
+        default=None,
+        type=_host_port,
+        metavar="HOST:PORT",
+        help="serve the run live to Foxglove on the WebSocket protocol (default "
+        "127.0.0.1:8765; live backends only; docs/foxglove.md)",
+    )
     p.set_defaults(fn=cmd_run, error_exit=EXIT_FAILED, code_exit=EXIT_FAILED)
     setattr(p, "error", _exit_1(p))  # noqa: B010 - argparse calls self.error
