@@ -297,6 +297,7 @@ class _Scan:
         self.cut_at: int | None = None  # where a truncated log's complete records end
         self.loose: list[tuple[int, int]] = []  # messages outside chunks: (offset, length)
         self.lost_index = False  # the message indexes after a skipped chunk: tallied
+        self.undeclared: dict[int, int] = {}  # salvage: channel id -> messages skipped
         self.name = src.name
         self.f = f
         self.size = size
@@ -351,6 +352,8 @@ class _Scan:
         if len(magic) < 8:
             raise self.truncated_header(len(magic))
         self.complete = self._has_footer()
+        if self.salvage and self.complete:
+            self._preload_summary()
         f.seek(8)
         self.crc = zlib.crc32(magic)
         pos = 8
@@ -447,6 +450,42 @@ class _Scan:
             )
         self.truncated = True
         self.cut_at = pos
+
+    def _preload_summary(self) -> None:
+        """Salvage: the schemas and channels the summary repeats, so that chunks after
+        a damaged one that declared them still read. A damaged summary adds nothing."""
+        f, size = self.f, self.size
+        f.seek(size - 8 - 29)
+        head = f.read(9 + 20)
+        opcode, length = _HEAD.unpack_from(head)
+        if opcode != _FOOTER or length != 20:
+            return
+        (start,) = struct.unpack_from("<Q", head, 9)
+        if not 8 < start < size - 37:
+            return
+        f.seek(start)
+        data = f.read(size - 37 - start)
+        p = 0
+        schemas, channels = {}, {}
+        try:
+            while p + 9 <= len(data):
+                opcode, length = _HEAD.unpack_from(data, p)
+                body = data[p + 9 : p + 9 + length]
+                if opcode == _SCHEMA:
+                    rec = self._parse(_SCHEMA, body, start + p)
+                    schemas[rec.id] = rec
+                elif opcode == _CHANNEL:
+                    rec = self._parse(_CHANNEL, body, start + p)
+                    channels[rec.id] = rec
+                p += 9 + length
+        except Exception:  # a damaged summary: salvage without it
+            return
+        for rec in schemas.values():
+            if rec.id != 0:
+                self.schemas.setdefault(rec.id, rec)
+        for rec in channels.values():
+            if rec.schema_id == 0 or rec.schema_id in self.schemas:
+                self._channel(rec, start)
 
     def _resync(self, pos: int, why: str) -> int:
         """Salvage: the offset of the next chunk after ``pos`` that passes its CRC (its
@@ -750,6 +789,9 @@ class _Scan:
     ) -> None:
         entry = self.kinds.get(ch)
         if entry is None:
+            if self.salvage:  # declared in a damaged chunk: this message is lost too
+                self.undeclared[ch] = self.undeclared.get(ch, 0) + 1
+                return
             raise ValueError(f"message on undeclared channel {ch}")
         kind, topic = entry
         if kind is None:
@@ -890,6 +932,9 @@ class LogReader:
         self.truncated: bool = scan.truncated
         self.cut_at: int | None = scan.cut_at if scan.truncated else None
         self.damaged: list[DamagedRange] = list(scan.damaged)
+        #: salvage: MCAP messages skipped per channel id, their channel declared in a
+        #: damaged chunk
+        self.undeclared: dict[int, int] = dict(scan.undeclared)
         self.size: int = scan.size
         self._loose = scan.loose
         self._schemas = scan.schemas

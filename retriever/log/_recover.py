@@ -69,6 +69,7 @@ class Recovery:
     stats: int = 0
     lost_messages: list[Gap] = field(default_factory=list)
     lost_steps: list[Gap] = field(default_factory=list)
+    undeclared: dict[int, int] = field(default_factory=dict)  # channel id -> messages
 
     @property
     def lost(self) -> bool:
@@ -95,6 +96,10 @@ class Recovery:
             if d.lost:
                 listed = ", ".join(f"{t} {n}" for t, n in sorted(d.lost.items()))
                 out.append(f"  its message index listed MCAP messages per topic: {listed}")
+        for ch, n in sorted(self.undeclared.items()):
+            out.append(
+                f"skipped {n} MCAP messages on channel {ch}, declared only in a damaged chunk"
+            )
         for kind, gaps, unit in (
             ("stream", self.lost_messages, "seq"),
             ("flow", self.lost_steps, "tick"),
@@ -132,6 +137,7 @@ def recover(
     reader = open_log(src, salvage=True)
     try:
         rec = Recovery(src, dst, list(reader.damaged), reader.cut_at, reader.size)
+        rec.undeclared = dict(reader.undeclared)
         _write(reader, dst, mcap, rec, progress)
         if rec.damaged:
             rec.lost_messages, rec.lost_steps = _gaps(reader)
@@ -230,6 +236,8 @@ def _write(
 
 def _add(w: Any, channels: dict[int, int], body: memoryview) -> None:
     ch, seq, log_time, pub = _MSG_HEAD.unpack_from(body)
+    if ch not in channels:
+        return  # declared in a damaged chunk (reader.undeclared counts these)
     w.add_message(
         channels[ch], log_time=log_time, data=bytes(body[22:]), publish_time=pub, sequence=seq
     )

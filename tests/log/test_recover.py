@@ -197,3 +197,38 @@ def test_recover_refuses_to_overwrite_its_source_and_bad_headers(
     assert code == 2
     code, text = cli("log", "recover", str(clean_log), "-o", str(tmp_path / "same.mcap"))
     assert code == 0 and "no damaged chunks" in text and "crashed" not in text
+
+
+def test_a_damaged_first_chunk_loses_only_its_own_records(
+    clean_log: Path, tmp_path: Path, cli: Any
+) -> None:
+    """The first chunk declares the schemas and the first channels: a complete log's
+    summary repeats them; a crashed one loses the messages on channels declared only
+    there, and says how many."""
+    r = rlog.open(clean_log)
+    first, second = r._chunks[0], r._chunks[1]
+    data = bytearray(clean_log.read_bytes())
+    data[first.offset + first.length // 2] ^= 0x01
+    bad = tmp_path / "first.mcap"
+    bad.write_bytes(bytes(data))
+    s = rlog.open(bad, salvage=True)
+    assert [(d.start, d.end) for d in s.damaged] == [
+        (first.record_offset, first.offset + first.length)
+    ]
+    assert len(s._chunks) == len(r._chunks) - 1 and not s.undeclared
+    lost = {e[1:4] for e in r._msgs} - {e[1:4] for e in s._msgs}
+    (d,) = s.damaged
+    assert d.log_time is not None and lost
+    assert all(d.log_time[0] <= t <= d.log_time[1] for *_, t in lost)
+    assert len(lost) == sum(n for topic, n in d.lost.items() if not topic.startswith("/"))
+    # The same damage in a crashed log (cut in its last chunk): no summary to fall back on.
+    cut = tmp_path / "first-crashed.mcap"
+    last = r._chunks[-1]
+    cut.write_bytes(bytes(data[: last.offset + 10]))
+    c = rlog.open(cut, salvage=True)
+    assert c.truncated and c.undeclared and len(c._chunks) >= 1
+    fixed = tmp_path / "fixed.mcap"
+    code, text = cli("log", "recover", str(cut), "-o", str(fixed))
+    assert code == 1 and "declared only in a damaged chunk" in text
+    assert len(rlog.open(fixed)._msgs) == len(c._msgs)
+    assert second.record_offset > first.record_offset
