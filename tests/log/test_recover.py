@@ -72,7 +72,9 @@ def test_recovered_crashed_logs_open_in_make_reader_and_replay_exactly(
     plans = [(tmp_path / f"crash{i}.mcap", rng.uniform(0.0, 0.4)) for i in range(KILLS)]
     with ThreadPoolExecutor(max_workers=4) as pool:
         list(pool.map(lambda plan: run_and_kill(*plan, child_env), plans))
-    assert len({p.stat().st_size for p, _ in plans}) == KILLS  # killed at different points
+    # Killed at different points (the runs are identical, so two kills between the same
+    # two flushes leave identical files).
+    assert len({p.stat().st_size for p, _ in plans}) > KILLS // 2
     for i, (path, _) in enumerate(plans):
         with pytest.raises(McapError):
             mcap_read(path)  # the crashed file: no summary
