@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="retriever",
         description="Retriever robot-agent runtime",
-        epilog="exit status: 0 success, 1 check errors / replay divergences / run failed, "
+        epilog="exit status: 0 success, 1 check errors / replay divergences / run failed / "
+        "recover skipped damaged chunks, "
         "2 unusable input or usage, 3 run ended faulted, 4 replay refused code, "
         "5 replayed code raised, 130 interrupted. 'retriever CMD --help' for a command.",
     )

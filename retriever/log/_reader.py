@@ -910,7 +910,8 @@ class LogReader:
     ``metadata`` (every header entry except the IR: versions, seed, ...), ``truncated``
     (True when the log was cut short and read back up to its last complete record),
     ``cut_at`` (where a truncated log's last complete record ends, else None),
-    ``damaged`` (the :class:`DamagedRange` list ``open(..., salvage=True)`` skipped).
+    ``damaged`` (the :class:`DamagedRange` list ``open(..., salvage=True)`` skipped),
+    ``size`` (of the file, in bytes).
 
     Records: :meth:`steps` (tag order), :meth:`step_count`, :meth:`messages`,
     :meth:`message`, :meth:`message_index`, :meth:`faults`, :meth:`drops`, :meth:`stats`,
