@@ -289,3 +289,21 @@ def test_run_foxglove_serves_a_trio_run_and_refuses_the_sim(cli, capsys):
         cli("run", prog, "--until", "0.3", "--backend", "trio", "--foxglove", "host:99999")
     assert e.value.code == 1
     assert "expected HOST:PORT" in capsys.readouterr().err
+
+
+def test_a_scalar_stream_plots_as_value(tmp_path):
+    from retriever._records import Message, tag_key
+
+    path = tmp_path / "scalar.mcap"
+    values = [0.5 * k for k in range(40)] + [float("nan"), np.float32(2.5), 7]
+    with rlog.LogWriter(path, ir_json='{"x": 1}', background=False) as w:
+        for k, v in enumerate(values):
+            w.message(Message("imu.yaw", k, tag_key(k * 10_000_000, 0), k * 10_000_000, v), k)
+    view = tmp_path / "view.mcap"
+    assert rlog.export_foxglove(rlog.open(path), view) == {"/imu/yaw": len(values)}
+    ((schema, channel, _),) = {(s.name, c.topic, 0) for s, c, _ in read_view(view)["/imu/yaw"]}
+    assert schema == "retriever.imu.yaw" and channel == "/imu/yaw"
+    got = read_view(view)["/imu/yaw"]
+    assert [d["value"] for *_, (_, d) in got] == [0.5 * k for k in range(40)] + [None, 2.5, 7]
+    assert [m.log_time for *_, (m, _) in got] == [k * 10_000_000 for k in range(len(values))]
+    assert json.loads(got[0][0].data)["properties"]["value"] == {"type": "number"}
