@@ -184,6 +184,14 @@ def test_a_damaged_record_header_resyncs_at_the_next_chunk(clean_log: Path, tmp_
     assert d.start == c.record_offset and d.end == nxt.record_offset
     assert len(s._chunks) == len(r._chunks) - 1
     assert s.step_count() <= r.step_count() and len(s._msgs) < len(r._msgs)
+    # Crashed as well (no footer): without salvage the bad length looks like the end.
+    cut = tmp_path / "framing-crashed.mcap"
+    cut.write_bytes(bytes(data[: r._chunks[-1].offset + 10]))
+    plain = rlog.open(cut)
+    assert plain.truncated and len(plain._chunks) == len(r._chunks) // 3
+    salvaged = rlog.open(cut, salvage=True)
+    assert salvaged.truncated and salvaged.damaged[0].start == c.record_offset
+    assert len(salvaged._chunks) == len(r._chunks) - 2  # the damaged one and the cut one
 
 
 def test_recover_refuses_to_overwrite_its_source_and_bad_headers(
