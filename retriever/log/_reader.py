@@ -490,7 +490,8 @@ class _Scan:
     def _resync(self, pos: int, why: str) -> int:
         """Salvage: the offset of the next chunk after ``pos`` that passes its CRC (its
         header consistent, its records decompressing to the stated size), recording
-        ``[pos, that)`` as damaged; -1 (and the rest of the file damaged) if none."""
+        ``[pos, that)`` as damaged; -1 if none: then the rest of a complete file is
+        damaged, and the rest of a crashed one its unfinished tail."""
         f, size = self.f, self.size
         at = pos + 1
         block = 4 << 20
@@ -508,8 +509,11 @@ class _Scan:
                     return c
                 i = buf.find(b"\x06", i + 1)
             at += block
-        self.damaged.append(DamagedRange(pos, size, why, None, {}))
         self.truncated = True
+        if self.complete:
+            self.damaged.append(DamagedRange(pos, size, why, None, {}))
+        else:  # no footer and no chunk after it: the unfinished tail of a crashed run
+            self.cut_at = pos
         return -1
 
     def _chunk_ok(self, c: int, length: int) -> bool:

@@ -242,3 +242,19 @@ def test_a_damaged_first_chunk_loses_only_its_own_records(
     assert code == 1 and "declared only in a damaged chunk" in text
     assert len(rlog.open(fixed)._msgs) == len(c._msgs)
     assert second.record_offset > first.record_offset
+
+
+def test_a_crash_inside_a_record_is_a_cut_not_damage(
+    clean_log: Path, tmp_path: Path, cli: Any
+) -> None:
+    r = rlog.open(clean_log)
+    last = r._chunks[-1]
+    data = clean_log.read_bytes()
+    for cut_at in (last.record_offset + 3, last.record_offset + 9 + 40, last.offset + 100):
+        cut = tmp_path / f"cut{cut_at}.mcap"
+        cut.write_bytes(data[:cut_at])
+        s = rlog.open(cut, salvage=True)
+        assert s.truncated and not s.damaged and s.cut_at == last.record_offset
+        code, text = cli("log", "recover", str(cut), "-o", str(tmp_path / f"fixed{cut_at}.mcap"))
+        assert code == 0, text
+        assert f"crashed log: bytes {last.record_offset}-{cut_at}" in text
