@@ -317,8 +317,9 @@ class LiveViewer:
         fg = require_foxglove()
         self.view = FoxgloveView()
         self.queue: queue.Queue[tuple[Any, ...] | None] = queue.Queue(queue_size)
-        self.dropped = 0
-        self.sent = 0
+        self.dropped = 0  # messages the viewer skipped (the queue was full)
+        self.sent = 0  # messages handed to the server
+        self._count_lock = threading.Lock()
         try:
             self.server = fg.start_server(
                 name="retriever", host=host, port=port, context=self.view.context
@@ -342,13 +343,15 @@ class LiveViewer:
         try:
             self.queue.put_nowait((stream, i, key, data))
         except queue.Full:
-            self.dropped += 1
+            with self._count_lock:  # several threads publish; only drops take it
+                self.dropped += 1
 
     def fault(self, f: Fault) -> None:
         try:
             self.queue.put_nowait(("", 0, 0, f))
         except queue.Full:
-            self.dropped += 1
+            with self._count_lock:
+                self.dropped += 1
 
     # -- the viewer's thread ------------------------------------------------------------
 
