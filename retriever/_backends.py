@@ -32,7 +32,9 @@ class Backend(Protocol):
     ``RawStep`` records and ``open_log`` for the log) and schedule its steps; they do
     not re-implement selection, resolution, publishing or recording. An option that
     has no meaning for a backend is refused with a ``ConfigError`` naming it, never
-    silently ignored — except ``max_wait`` on the sim, where it is vacuous.
+    silently ignored — except ``max_wait`` on the sim, where it is vacuous. ``keep``
+    ("all", "none", "last:N"): the records kept in memory; the engine's ``keep=`` and
+    ``compact()``, called when ``len(raw)`` reaches ``compact_at``, implement it.
     """
 
     def __call__(
@@ -49,6 +51,7 @@ class Backend(Protocol):
         log_options: dict[str, Any] | None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        keep: str = "all",
     ) -> RunResult: ...
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections.abc import Callable
 from hashlib import blake2b
 from typing import Any
@@ -43,7 +44,7 @@ from ._records import (
     StepRecord,
     key_tag,
 )
-from ._result import RunResult
+from ._result import KEEP_DEFAULT, RunResult, parse_keep
 from ._runtime import StepContext, call_step, seed_flow
 from ._safety import SafetySupervisor
 from ._simfast import make_out_publisher, make_plain_step
@@ -285,20 +286,25 @@ class Trace:
         raw: list[Raw],
         streams: dict[str, Stream],
         start_wall: int,
+        keep_n: int | None = None,
     ) -> None:
-        self.start_wall = start_wall
+        self.start_wall = start_wall  # wall end of the record before raw[0]
         self.wall_starts: dict[tuple[int, int], int] | None = None  # live: measured
         self.rts = rts
         self.raw = raw
         self.streams = streams
+        self.keep_n = keep_n  # run(keep=...): None all, 0 none, N the last N
 
     def record(self, r: Raw, wall_start: int) -> StepRecord:
         return StepRecord.from_row(step_row(self.rts[r[R.flow]], r, wall_start))
 
     def records(self) -> list[StepRecord]:
-        """Public records in (tag, flow name) order; a record's wall start is the end
-        of the step executed before it (or measured, in live runs)."""
+        """Public records in (tag, flow name) order — the last ``keep_n`` of them when
+        the run kept only those; a record's wall start is the end of the step executed
+        before it (or measured, in live runs)."""
         out: list[StepRecord] = []
+        if self.keep_n == 0:
+            return out
         w0 = self.start_wall
         starts = self.wall_starts
         if starts is None:  # execution order: derive each step's wall start
@@ -307,7 +313,10 @@ class Trace:
                 w_start[(r[R.flow], r[R.tick])] = w0
                 w0 = r[R.wall_end]
             starts = w_start
-        for r in sorted(self.raw, key=_rec_order):
+        ordered = sorted(self.raw, key=_rec_order)
+        if self.keep_n is not None:
+            ordered = ordered[-self.keep_n :]
+        for r in ordered:
             out.append(self.record(r, starts.get((r[R.flow], r[R.tick]), r[R.wall_end])))
         return out
 
@@ -345,7 +354,10 @@ class Engine:
         writer: Any = None,
         on_event: Callable[[int, str], None],
         wall_start: Callable[[Raw], int] | None = None,
+        keep: str = KEEP_DEFAULT,
     ) -> None:
+        self.keep = keep
+        self.keep_n = parse_keep(keep)
         if (
             isinstance(until, bool)
             or not isinstance(until, (int, float))
@@ -383,6 +395,7 @@ class Engine:
         self.taps: dict[str, list[Any]] = {}
         self.start_wall = time_ns()
         self._build()
+        self._init_keep()
 
     # -- setup ----------------------------------------------------------------------
     def _build(self) -> None:
@@ -865,8 +878,122 @@ class Engine:
         row = step_row(rt, r, wall_start, ids, hashes)
         return messages, row
 
+    # -- records kept in memory (run(keep=...), docs/design.md §7) ---------------------
+    #: records between compactions of a run that does not keep everything
+    COMPACT = 20_000
+    #: records kept past the last N of ``keep="last:N"`` (and always): tag order may
+    #: differ a little from execution order, and the log writer may still read them
+    TAIL = 1024
+
+    def _init_keep(self) -> None:
+        """State of :meth:`compact`: how far each port has read each stream, how far
+        each stream is freed, the records dropped so far."""
+        n = self.keep_n
+        self.tail = 0 if n is None else n + self.TAIL
+        #: a backend calls :meth:`compact` once ``len(raw)`` reaches this
+        self.compact_at = sys.maxsize if n is None else self.tail + self.COMPACT
+        self.raw_dropped = 0  # records dropped from the front of ``raw``
+        self.late_dropped = [0] * len(self.rt_list)  # of those, with late inputs
+        #: per flow, per port: the lowest stream index any later step of it may read
+        self._read_lo = [[0] * len(rt.ports) for rt in self.rt_list]
+        self._ticks_seen = [0] * len(self.rt_list)
+        self._freed = {name: 0 for name in self.streams}  # stream -> slots freed
+        self._readers: dict[str, list[tuple[int, int]]] = {name: [] for name in self.streams}
+        for rt in self.rt_list:
+            for i, s in enumerate(rt.in_streams):
+                self._readers[s.name].append((rt.index, i))
+
+    def compact(self) -> list[Raw]:
+        """Drop the records a ``keep="none"``/``"last:N"`` run no longer keeps and free
+        the messages no step can read again; return the dropped records (a backend
+        forgets what it keeps per record). Counts stay exact (they live on the flows).
+
+        A message is freed (its value, tag and time replaced by None/-1, in place: the
+        stream index of every later message is its seq) once it is older than (a) what
+        each reader port last consumed — a port's selections never move back, for every
+        sync policy — (b) every output of a record still in memory, which the log writer
+        may not have written yet (the queue's depth bounds how many) or which ``last:N``
+        keeps, and (c) the stream's newest message."""
+        raw = self.raw
+        n = len(raw)
+        tail = self.tail
+        if self.writer is not None:
+            tail = max(tail, self.writer.statistics()["queue_depth"] + self.TAIL)
+        cut = n - tail
+        if cut <= 0:
+            self.compact_at = n + self.COMPACT
+            return []
+        self._advance_readers(n)
+        dropped = raw[:cut]
+        del raw[:cut]
+        self.raw_dropped += cut
+        self.start_wall = dropped[-1][R.wall_end]
+        late = self.late_dropped
+        for r in dropped:
+            if r[R.late] is not None:
+                late[r[R.flow]] += 1
+        self._free_streams()
+        self.compact_at = len(raw) + self.COMPACT
+        return dropped
+
+    def _advance_readers(self, n: int) -> None:
+        """Raise each port's read mark to the lowest index of the newest selection of
+        its flow (scanning back from the newest record until every flow that ticked
+        since the last compaction is found; a port whose newest step selected nothing
+        keeps its mark)."""
+        raw, rts, lo = self.raw, self.rt_list, self._read_lo
+        missing = {rt.index for rt in rts if rt.ticks != self._ticks_seen[rt.index] and rt.ports}
+        for rt in rts:
+            self._ticks_seen[rt.index] = rt.ticks
+        i = n
+        while missing and i > 0:
+            i -= 1
+            r = raw[i]
+            f = r[R.flow]
+            if f not in missing:
+                continue
+            missing.discard(f)
+            marks = lo[f]
+            for k, sel in enumerate(r[R.sels]):
+                if sel is None:
+                    continue
+                if type(sel) is int:
+                    low = sel
+                elif type(sel) is range:
+                    low = sel.start if len(sel) else None
+                else:
+                    low = min(sel, default=None)
+                if low is not None and low > marks[k]:
+                    marks[k] = low
+
+    def _free_streams(self) -> None:
+        held: dict[str, int] = {}  # stream -> lowest output index of a record in memory
+        want = len(self.streams)
+        for r in self.raw:
+            outs = r[R.outs]
+            if outs is None:
+                continue
+            pairs = ((self.rt_list[r[R.flow]].out_stream, outs),) if type(outs) is int else outs
+            for s, i in pairs:
+                if s.name not in held:
+                    held[s.name] = i
+            if len(held) == want:
+                break
+        lo = self._read_lo
+        for name, s in self.streams.items():
+            top = len(s) - 1
+            top = min(top, held.get(name, top))
+            for f, k in self._readers[name]:
+                top = min(top, lo[f][k])
+            a = self._freed[name]
+            if top > a:
+                s.values[a:top] = [None] * (top - a)
+                s.keys[a:top] = [-1] * (top - a)
+                s.ts[a:top] = [-1] * (top - a)
+                self._freed[name] = top
+
     def trace(self) -> Trace:
-        return Trace(self.rt_list, self.raw, self.streams, self.start_wall)
+        return Trace(self.rt_list, self.raw, self.streams, self.start_wall, self.keep_n)
 
     def result(self, backend: str = "sim") -> RunResult:
         trace = self.trace()
@@ -881,6 +1008,7 @@ class Engine:
             counts=trace.counts(),
             faults=sorted(self.supervisor.faults, key=lambda f: (f.tag, f.source)),
             drops=self.drops,
+            keep=self.keep,
         )
 
 

@@ -47,7 +47,7 @@ from ._osclock import OS_CLOCK
 from ._pipeline import BUILTIN_EVENTS, Pipeline
 from ._realtime import RealtimeLoop, elevate, max_missed_of
 from ._records import MICRO_BITS, R, tag_key
-from ._result import RunResult
+from ._result import KEEP_DEFAULT, RunResult
 from ._rtproc import ProcessFlow, SharedCounters
 from ._time import Clock, VirtualClock
 
@@ -90,6 +90,7 @@ class LiveRunner:
         on_error: str,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        keep: str = KEEP_DEFAULT,
     ) -> None:
         require("trio", what="the trio backend", extra="trio")  # fail early, with the hint
 
@@ -103,6 +104,7 @@ class LiveRunner:
             on_error=on_error,
             on_event=self.on_event,
             wall_start=self._wall_start_of,
+            keep=keep,
         )
         self.ir = ir
         self.until_ns = self.engine.until_ns
@@ -214,6 +216,12 @@ class LiveRunner:
             self.rate_wm[i] = self.watermark(rt)
         if self.procs:
             self.shared.a[i] = n
+        eng = self.engine
+        if len(eng.raw) >= eng.compact_at and threading.get_ident() == self._trio_ident:
+            # run(keep="none"/"last:N"), on the trio thread only (never a realtime one)
+            wall0 = self.wall0
+            for r in eng.compact():
+                wall0.pop((r[R.flow], r[R.tick]), None)
 
     def _share_stop(self) -> None:
         self.shared.set_stop(self.engine.supervisor.stop_key)
@@ -582,9 +590,10 @@ class LiveRunner:
                 "deadline_misses": {rt.name: self.deadline_misses[rt.index] for rt in self.rts},
                 "stopped_by": self.stopped_by,
             },
+            keep=eng.keep,
         )
         for rt in self.rts:
-            res.counts[rt.name]["late"] = sum(
+            res.counts[rt.name]["late"] = eng.late_dropped[rt.index] + sum(
                 1 for r in raw if r[R.flow] == rt.index and r[R.late] is not None
             )
         return res
@@ -704,10 +713,12 @@ def run_trio(
     log_options: dict[str, Any] | None,
     max_wait: float | None = None,
     clock: Clock | None = None,
+    keep: str = KEEP_DEFAULT,
 ) -> RunResult:
     """Backend entry point for ``backend="trio"``. ``clock``: the time source
     (default :data:`~retriever.OS_CLOCK`; a :class:`~retriever.VirtualClock` runs the
-    live backend in virtual time, see :func:`_trio_clock`)."""
+    live backend in virtual time, see :func:`_trio_clock`). ``keep``: which records
+    stay in memory (:class:`~retriever.RunResult`)."""
     trio = require("trio", what="the trio backend", extra="trio")
     if semantics != "snapshot":
         raise ConfigError("run: the trio backend implements semantics='snapshot' only")
@@ -722,6 +733,7 @@ def run_trio(
             on_error=on_error,
             max_wait=max_wait,
             clock=clock,
+            keep=keep,
         )
         live.start_processes()  # fork before the log writer starts its thread
         if log is not None:

@@ -186,6 +186,7 @@ class Pipeline:
         log_options: dict[str, Any] | None = None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        keep: str = "all",
     ) -> RunResult:
         """Run the program until logical time ``until`` (s, half-open: every tick with
         time < until runs). See docs/design.md §5 for the backends.
@@ -196,9 +197,14 @@ class Pipeline:
         with them marked late (default: half the consumer's period, at most 50 ms);
         ``clock`` (live only): the time source, :data:`~retriever.OS_CLOCK` by default — a
         :class:`~retriever.VirtualClock` runs a live backend in virtual time (tests).
-        The sim backend is virtual time by construction and takes no clock."""
+        The sim backend is virtual time by construction and takes no clock.
+        ``keep``: the records a run keeps in memory — ``"all"`` (default), ``"none"`` or
+        ``"last:N"``; with a log the others are read back from it (docs/design.md §7,
+        :class:`~retriever.RunResult`)."""
         from ._backends import get_backend
+        from ._result import parse_keep
 
+        parse_keep(keep)
         runner = get_backend(backend)
         ir = self.compile()
         if log is not None:  # replay finds program files relative to the log, too
@@ -215,6 +221,7 @@ class Pipeline:
             log_options=log_options,
             max_wait=max_wait,
             clock=clock,
+            keep=keep,
         )
 
     def __repr__(self) -> str:

@@ -23,7 +23,7 @@ from ._errors import ConfigError
 from ._ir import GraphIR
 from ._pipeline import Pipeline
 from ._records import MICRO_BITS, tag_key
-from ._result import RunResult
+from ._result import KEEP_DEFAULT, RunResult
 from ._time import Clock
 
 __all__ = ["SimRunner", "run_sim"]
@@ -46,6 +46,7 @@ class SimRunner:
         semantics: str = "snapshot",
         on_error: str = "raise",
         writer: Any = None,
+        keep: str = KEEP_DEFAULT,
     ) -> None:
         self.engine = eng = Engine(
             pipe,
@@ -56,6 +57,7 @@ class SimRunner:
             on_error=on_error,
             writer=writer,
             on_event=self._push_event,
+            keep=keep,
         )
         self.ir = ir
         self.until_ns = eng.until_ns
@@ -121,6 +123,7 @@ class SimRunner:
             finally:
                 gc.unfreeze()
             return self.engine.result()
+        eng, raw = self.engine, self.raw
         while heap:
             entry = pop(heap)
             key = entry[0]
@@ -129,6 +132,8 @@ class SimRunner:
             payload = entry[3]
             t_ns = key >> MICRO_BITS
             if entry[1]:  # a Rate group: [k, phase, NS*den, num, flows]
+                if len(raw) >= eng.compact_at:  # run(keep="none"/"last:N")
+                    eng.compact()
                 k = payload[0] = payload[0] + 1
                 t = payload[1] + k * payload[2] // payload[3]
                 if t < until:
@@ -207,6 +212,8 @@ class SimRunner:
                     rt.fast(key, t)
             base = start if entries is w0 else base + h
             entries = w1
+            if len(self.raw) >= self.engine.compact_at:  # run(keep="none"/"last:N")
+                self.engine.compact()
             if len(self.raw) >= refreeze:
                 # The trace only grows: move it out of the cyclic GC's way, or every
                 # full collection walks all of it (quadratic in run length). Objects
@@ -250,6 +257,8 @@ class SimRunner:
             due.sort(key=attrgetter("index"))
             for rt in due:
                 rt.fast(key, key >> MICRO_BITS)
+            if len(self.raw) >= self.engine.compact_at:  # run(keep="none"/"last:N")
+                self.engine.compact()
 
 
 def run_sim(
@@ -265,10 +274,12 @@ def run_sim(
     log_options: dict[str, Any] | None,
     max_wait: float | None = None,
     clock: Clock | None = None,
+    keep: str = KEEP_DEFAULT,
 ) -> RunResult:
     """Backend entry point for ``backend="sim"`` (``max_wait`` has no meaning in
     virtual time: every message a snapshot needs exists when it is taken; the sim is
-    its own virtual clock, so ``clock`` must be None)."""
+    its own virtual clock, so ``clock`` must be None). ``keep``: which records stay in
+    memory (:class:`~retriever.RunResult`)."""
     if clock is not None:
         raise ConfigError(
             "run: the sim backend runs in its own virtual time and takes no clock; "
@@ -276,7 +287,14 @@ def run_sim(
         )
     if log is None:
         return SimRunner(
-            pipe, ir, until=until, seed=seed, events=events, semantics=semantics, on_error=on_error
+            pipe,
+            ir,
+            until=until,
+            seed=seed,
+            events=events,
+            semantics=semantics,
+            on_error=on_error,
+            keep=keep,
         ).run()
     with open_log(
         log, ir, seed=seed, semantics=semantics, backend="sim", until=until, options=log_options
@@ -290,6 +308,7 @@ def run_sim(
             semantics=semantics,
             on_error=on_error,
             writer=w,
+            keep=keep,
         )
         runner.supervisor.add_listener(w.fault)
         res = runner.run()

@@ -65,7 +65,10 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     args.doing = f"while loading the program {args.program}"
     pipe = load_program(args.program)
     args.doing = f"while running {args.program}"
-    res = pipe.run(backend=args.backend, until=args.until, log=args.log, seed=args.seed)
+    keep = args.keep
+    if keep is None:  # the summary needs no records: only the last one, or the log
+        keep = "none" if args.log is not None else "last:1"
+    res = pipe.run(backend=args.backend, until=args.until, log=args.log, seed=args.seed, keep=keep)
     text = res.summary()
     stopped = res.stats.get("stopped_by")
     if stopped:
@@ -125,6 +128,17 @@ run; 130 interrupted (SIGINT or SIGTERM; the summary says "interrupted at T s").
 """
 
 
+def _keep(text: str) -> str:
+    from .._errors import ConfigError
+    from .._result import parse_keep
+
+    try:
+        parse_keep(text)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("run: ")) from None
+    return text
+
+
 def _exit_1(parser: argparse.ArgumentParser) -> Any:
     def error(message: str) -> NoReturn:
         parser.print_usage(sys.stderr)
@@ -157,5 +171,13 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--backend", default="sim", help="sim (default), trio, or an installed one")
     p.add_argument("--seed", type=int, default=0, help="seed of every flow's self.rng (default 0)")
     p.add_argument("--log", default=None, help="write an MCAP field log to this path")
+    p.add_argument(
+        "--keep",
+        type=_keep,
+        default=None,
+        metavar="all|none|last:N",
+        help="step records kept in memory during the run (default: none with --log, "
+        "else last:1; the summary needs no more)",
+    )
     p.set_defaults(fn=cmd_run, error_exit=EXIT_FAILED, code_exit=EXIT_FAILED)
     setattr(p, "error", _exit_1(p))  # noqa: B010 - argparse calls self.error
