@@ -880,7 +880,7 @@ class Engine:
 
     # -- records kept in memory (run(keep=...), docs/design.md §7) ---------------------
     #: records between compactions of a run that does not keep everything
-    COMPACT = 20_000
+    COMPACT = 10_000
     #: records kept past the last N of ``keep="last:N"`` (and always): tag order may
     #: differ a little from execution order, and the log writer may still read them
     TAIL = 1024
@@ -903,7 +903,7 @@ class Engine:
             for i, s in enumerate(rt.in_streams):
                 self._readers[s.name].append((rt.index, i))
 
-    def compact(self) -> list[Raw]:
+    def compact(self, *, wait_writer: bool = False) -> list[Raw]:
         """Drop the records a ``keep="none"``/``"last:N"`` run no longer keeps and free
         the messages no step can read again; return the dropped records (a backend
         forgets what it keeps per record). Counts stay exact (they live on the flows).
@@ -913,12 +913,20 @@ class Engine:
         each reader port last consumed — a port's selections never move back, for every
         sync policy — (b) every output of a record still in memory, which the log writer
         may not have written yet (the queue's depth bounds how many) or which ``last:N``
-        keeps, and (c) the stream's newest message."""
+        keeps, and (c) the stream's newest message.
+
+        ``wait_writer`` (the sim: virtual time can wait): when the log writer is more
+        than :attr:`COMPACT` records behind, wait until it has written everything, so
+        its queue does not hold the run's records instead."""
         raw = self.raw
         n = len(raw)
         tail = self.tail
         if self.writer is not None:
-            tail = max(tail, self.writer.statistics()["queue_depth"] + self.TAIL)
+            depth = self.writer.statistics()["queue_depth"]
+            if wait_writer and depth > self.COMPACT:
+                self.writer.flush()
+                depth = self.writer.statistics()["queue_depth"]
+            tail = max(tail, depth + self.TAIL)
         cut = n - tail
         if cut <= 0:
             self.compact_at = n + self.COMPACT

@@ -15,6 +15,11 @@ previous step (a 1 kHz controller reading a 200 Hz state) reuses those messages,
 plain ``Latest`` port their value, so a message is looked up and decoded once, not
 once per step. Every step is still fed its record's messages and every output hashed
 and compared. ``benchmarks/bench_log.py`` measures it.
+
+Memory: records stream from the log one at a time. A recomputed output is held only
+while a re-executed flow may still read it: each reading port's selections never move
+back (every sync policy), so once every reader of a stream has consumed past a
+message, the message is freed (``ReplayReport.held_peak`` is the most held at once).
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from ._ir import GraphIR
 from ._pipeline import Pipeline
 from ._program import import_object
 from ._records import ROW, Message, StepRecord
+from ._result import RunResult
 from ._runtime import StepContext, call_step, seed_flow
 from ._sync import PortMeta
 
@@ -68,12 +74,14 @@ class Divergence:
 @dataclass
 class ReplayReport:
     """``steps``: records replayed (executed and skipped) of the re-executed flows;
-    ``divergences``: every mismatch in tag order; ``first_divergence`` or None."""
+    ``divergences``: every mismatch in tag order; ``first_divergence`` or None;
+    ``held_peak``: the most recomputed outputs held at once for re-executed readers."""
 
     steps: int = 0
     executed: int = 0
     divergences: list[Divergence] = field(default_factory=list)
     flows: tuple[str, ...] = ()
+    held_peak: int = 0
 
     @property
     def first_divergence(self) -> Divergence | None:
@@ -104,6 +112,16 @@ class _Trace:
     def __init__(self, source: Any) -> None:
         #: the log file replayed (None for a RunResult): where replay may load code from
         self.log_path: str | None = None
+        #: a RunResult of this process (its classes ran here: no trust rules apply)
+        self.from_result = isinstance(source, RunResult)
+        if isinstance(source, RunResult) and not source.kept_all:
+            if source.log_path is None:
+                raise ConfigError(
+                    f"replay: the run kept {'no' if source.keep == 'none' else 'not all'} "
+                    f"records (keep={source.keep!r}) and wrote no log; run with log=PATH "
+                    "or keep='all' to replay it"
+                )
+            source = source.log_path  # its records and messages are in the log
         if isinstance(source, (str, os.PathLike)):
             from . import log as _log
 
@@ -233,7 +251,7 @@ def replay(
     trace = _Trace(source)
     if pipeline is not None:
         pipe = pipeline
-    elif trace.log_path is not None:  # a log came from elsewhere: the trust rules apply
+    elif trace.log_path is not None and not trace.from_result:  # from elsewhere: trust rules
         from ._logprogram import pipeline_from_log
 
         pipe = pipeline_from_log(trace.ir, trace.log_path, trust=trust_log)
@@ -265,10 +283,15 @@ def replay(
         if e.producer.name in chosen and e.consumer.name in chosen
     }
     inputs: dict[str, list[_Input]] = {n: [] for n in chosen}
+    held: dict[str, _Held] = {}  # kept stream -> its re-executed readers
     for e in pipe.edges:
         c, p = e.consumer.name, e.producer.name
         if c in chosen:
-            inputs[c].append(_Input(make_port(e.port, e.where, e.sync, p), p, p in chosen))
+            inp = _Input(make_port(e.port, e.where, e.sync, p), p, p in chosen)
+            inputs[c].append(inp)
+            if inp.own:
+                inp.held = held.setdefault(e.stream, _Held(e.stream))
+                inp.held.readers.append(inp)
     report = ReplayReport(flows=tuple(sorted(chosen)))
     runners: dict[str, _FlowReplay] = {}
     for n in sorted(chosen):
@@ -310,6 +333,26 @@ _SKIPPED, _LATE, _EVENTS, _DETAIL = ROW.skipped, ROW.late, ROW.events, ROW.detai
 _NOTHING: tuple[str, ...] = ()  # the IDs of a port the record does not list
 
 
+class _Held:
+    """The recomputed messages of one stream that re-executed flows read, and those
+    readers: a message is freed once every reader consumed past it."""
+
+    __slots__ = ("freed", "name", "readers")
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.readers: list[_Input] = []
+        self.freed = 0  # messages with seq < freed are gone
+
+    def release(self, produced: dict[str, Message]) -> None:
+        low = min(r.mark for r in self.readers)
+        name = self.name
+        for seq in range(self.freed, low):
+            produced.pop(f"{name}#{seq}", None)
+        if low > self.freed:
+            self.freed = low
+
+
 class _Input:
     """One input port of a re-executed flow, and the messages its last step got: a
     high-rate consumer of a slower stream gets the same message many steps running,
@@ -317,7 +360,9 @@ class _Input:
 
     __slots__ = (
         "default",
+        "held",
         "ids",
+        "mark",
         "msgs",
         "name",
         "own",
@@ -340,6 +385,8 @@ class _Input:
         self.msgs: list[Message] = []  # ...their messages...
         self.stream: Stream | None = None  # ...as a Stream (non-plain ports)...
         self.value: Any = self.default  # ...and the value they give (plain ports)
+        self.held: _Held | None = None  # own: the stream's recomputed messages
+        self.mark = 0  # own: the lowest seq this port may still read
 
     def selection(self) -> Selection:
         return self.port.replay_selection(len(self.msgs))
@@ -369,6 +416,7 @@ class _FlowReplay:
             sname = f"{flow.name}.{o}"
             self.outs[o] = [sname, 0, sname in keep]
         self.divergences = report.divergences
+        self.report = report
 
     def diverge(self, row: Sequence[Any], kind: str, expected: Any, got: Any) -> None:
         t, m = row[_TAG]
@@ -390,6 +438,12 @@ class _FlowReplay:
                 return False
             msgs.append(m)
         inp.ids, inp.msgs, inp.stream = ids, msgs, None
+        if own and msgs:  # this port never reads below what it just consumed
+            low = min(m.seq for m in msgs)
+            if low > inp.mark:
+                inp.mark = low
+                assert inp.held is not None
+                inp.held.release(produced)
         if inp.plain:
             inp.value = msgs[0].value if msgs else inp.default
         return True
@@ -457,7 +511,10 @@ class _FlowReplay:
                 value.setflags(write=False)  # as the backends hand outputs on
             mid = f"{sname}#{seq}"
             if kept:
-                self.produced[mid] = Message(sname, seq, 0, t_ns, value)
+                produced = self.produced
+                produced[mid] = Message(sname, seq, 0, t_ns, value)
+                if len(produced) > self.report.held_peak:
+                    self.report.held_peak = len(produced)
             ids.append(mid)
             try:
                 hashes.append(hash_value(value))

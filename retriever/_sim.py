@@ -133,7 +133,7 @@ class SimRunner:
             t_ns = key >> MICRO_BITS
             if entry[1]:  # a Rate group: [k, phase, NS*den, num, flows]
                 if len(raw) >= eng.compact_at:  # run(keep="none"/"last:N")
-                    eng.compact()
+                    eng.compact(wait_writer=True)
                 k = payload[0] = payload[0] + 1
                 t = payload[1] + k * payload[2] // payload[3]
                 if t < until:
@@ -213,7 +213,7 @@ class SimRunner:
             base = start if entries is w0 else base + h
             entries = w1
             if len(self.raw) >= self.engine.compact_at:  # run(keep="none"/"last:N")
-                self.engine.compact()
+                self.engine.compact(wait_writer=True)
             if len(self.raw) >= refreeze:
                 # The trace only grows: move it out of the cyclic GC's way, or every
                 # full collection walks all of it (quadratic in run length). Objects
@@ -258,7 +258,7 @@ class SimRunner:
             for rt in due:
                 rt.fast(key, key >> MICRO_BITS)
             if len(self.raw) >= self.engine.compact_at:  # run(keep="none"/"last:N")
-                self.engine.compact()
+                self.engine.compact(wait_writer=True)
 
 
 def run_sim(
