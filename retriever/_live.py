@@ -216,12 +216,18 @@ class LiveRunner:
             self.rate_wm[i] = self.watermark(rt)
         if self.procs:
             self.shared.a[i] = n
-        eng = self.engine
-        if len(eng.raw) >= eng.compact_at and threading.get_ident() == self._trio_ident:
-            # run(keep="none"/"last:N"), on the trio thread only (never a realtime one)
-            wall0 = self.wall0
-            for r in eng.compact():
-                wall0.pop((r[R.flow], r[R.tick]), None)
+        if len(self.engine.raw) >= self.engine.compact_at:
+            self._compact()
+
+    def _compact(self) -> None:
+        """run(keep="none"/"last:N"): drop old records and free old messages — on the
+        trio thread only, never a realtime one (which wakes the trio thread after each
+        step, see _wake_reader)."""
+        if threading.get_ident() != self._trio_ident:
+            return
+        wall0 = self.wall0
+        for r in self.engine.compact():
+            wall0.pop((r[R.flow], r[R.tick]), None)
 
     def _share_stop(self) -> None:
         self.shared.set_stop(self.engine.supervisor.stop_key)
@@ -480,6 +486,8 @@ class LiveRunner:
                 if isinstance(self.clock, VirtualClock):
                     self.clock.release()
             self._raise_thread_error()
+            if len(self.engine.raw) >= self.engine.compact_at:
+                self._compact()
             self._progress()
 
     def wake(self) -> None:

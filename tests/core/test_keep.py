@@ -61,7 +61,10 @@ def without_wall(records: Any) -> list[list[Any]]:
 # -- the option ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("bad", ["some", "last:0", "last:-3", "last:x", "last:", "", "ALL", 3, None])
+BAD_KEEPS = ["some", "last:0", "last:-3", "last:x", "last:", "", "ALL", 3, None]
+
+
+@pytest.mark.parametrize("bad", BAD_KEEPS)
 def test_an_invalid_keep_is_a_one_line_error_naming_it(bad: Any) -> None:
     with pytest.raises(ConfigError) as e:
         canonical.build().run(until=0.1, keep=bad)
@@ -72,8 +75,7 @@ def test_an_invalid_keep_is_a_one_line_error_naming_it(bad: Any) -> None:
 
 def test_the_cli_refuses_an_invalid_keep_naming_it() -> None:
     p = subprocess.run(
-        [*CLI, "run", "deploy/agents/canonical.py"]
-        + ["--until", "0.1", "--keep", "last:zero"],
+        [*CLI, "run", "deploy/agents/canonical.py", "--until", "0.1", "--keep", "last:zero"],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -86,8 +88,7 @@ def test_the_cli_refuses_an_invalid_keep_naming_it() -> None:
 def test_the_cli_keeps_only_what_its_summary_needs(tmp_path: Path) -> None:
     log = tmp_path / "run.mcap"
     p = subprocess.run(
-        [*CLI, "run", "deploy/agents/canonical.py"]
-        + ["--until", "2", "--log", str(log)],
+        [*CLI, "run", "deploy/agents/canonical.py", "--until", "2", "--log", str(log)],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -108,9 +109,45 @@ def test_last_n_keeps_exactly_the_last_n_records(small_compaction: None) -> None
     assert without_wall(kept) == without_wall(list(full.steps())[-50:])
     assert last.counts == full.counts
     assert [f.to_dict() for f in last.faults] == [f.to_dict() for f in full.faults]
-    assert list(last.steps("controller_flow")) == [
-        r for r in kept if r.flow == "controller_flow"
-    ]
+    assert list(last.steps("controller_flow")) == [r for r in kept if r.flow == "controller_flow"]
+
+
+def test_last_n_in_memory_are_the_logs_last_n_wall_times_too(
+    tmp_path: Path, small_compaction: None
+) -> None:
+    res = canonical.build().run(until=10.0, keep="last:30", log=str(tmp_path / "l.mcap"))
+    assert len(res._records) == 30
+    assert rows(res._records) == rows(list(res.steps())[-30:])  # steps(): from the log
+    assert len(list(res.steps())) == sum(c["steps"] for c in res.counts.values())
+
+
+class RT(Flow):
+    realtime = True
+
+    def step(self, inp: Any) -> float:
+        return self.now
+
+
+def test_a_pipeline_of_realtime_threads_only_is_compacted_too(
+    small_compaction: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    dropped: list[int] = []
+    compact = Engine.compact
+
+    def counting(self: Engine, **kw: Any) -> Any:
+        out = compact(self, **kw)
+        dropped.append(len(out))
+        return out
+
+    monkeypatch.setattr(Engine, "compact", counting)
+    with Pipeline("OnlyRT") as p:
+        p.add(RT(name="a") @ Rate(hz=500), RT(name="b") @ Rate(hz=300))
+    with VirtualTime() as vt:
+        res = vt.run(p, until=4.0, keep="last:10")
+    assert res.counts["a"]["steps"] == 2000 and res.counts["b"]["steps"] == 1200
+    assert sum(dropped) > 2500  # of 3200 records: all but the last ~26 + 300 were dropped
+    assert len(res._records) == 10
+    assert (res._records[-1].flow, res._records[-1].tag) == ("a", (3_998_000_000, 0))
 
 
 def test_none_with_a_log_reads_back_the_records_a_kept_run_has(
@@ -241,8 +278,10 @@ def test_live_realtime_process_keeps_nothing_and_reads_the_log_back(
     assert len(back) == sum(c["steps"] for c in res.counts.values())
     assert res.counts["ctrl"]["steps"] == 400
     assert res._records == []
-    # the policy's chunks, freed in memory, were still read right: same trace as sim
-    assert res.trace() == build_live(Ctrl).run(until=2.0, seed=1).trace()
+    # what was freed in memory was logged and read right: the log replays exactly
+    # (every logged output hash is of the value the step produced)
+    rep = replay(res, build_live(CtrlProc))
+    assert rep.ok and rep.executed > 400
 
 
 # -- bounded memory ---------------------------------------------------------------------
