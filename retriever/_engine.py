@@ -965,6 +965,7 @@ class Engine:
             for k, sel in enumerate(r[R.sels]):
                 if sel is None:
                     continue
+                low: int | None
                 if type(sel) is int:
                     low = sel
                 elif type(sel) is range:
