@@ -1,0 +1,98 @@
+"""Memory of a long run of the canonical agent, by ``run(keep=...)`` (docs/design.md §7.7).
+
+    python benchmarks/bench_memory.py [--minutes 10] [--no-log]
+
+Each measurement is a fresh subprocess (peak RSS of the whole run, ``ru_maxrss``): the
+canonical agent of ``deploy/agents/canonical.py`` on the sim backend for ``--minutes``
+of sim time and a tenth of that (at least 2 min: a ``keep="none"`` run compacts every
+10 000 records, 41 s of this agent), with ``keep="all"`` and ``keep="none"``, writing a log
+in a temporary directory unless ``--no-log``. The growth between the two lengths,
+scaled to an hour, is the memory per hour of sim time; then the longer ``none`` log is
+replayed (0 divergences expected) and the most recomputed outputs replay held at once
+is printed with its peak RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_CHILD = """
+import json, resource, sys, time
+from retriever import replay
+from retriever._program import load_module
+
+canonical = load_module("deploy/agents/canonical.py")
+what, until, keep, log = sys.argv[1], float(sys.argv[2]), sys.argv[3], sys.argv[4] or None
+t0 = time.perf_counter()
+if what == "run":
+    res = canonical.build().run(until=until, keep=keep, log=log, events=[(12.5, "teleop_event")])
+    out = {"steps": sum(c["steps"] for c in res.counts.values())}
+else:
+    rep = replay(log, canonical.build())
+    out = {"steps": rep.steps, "divergences": len(rep.divergences), "held": rep.held_peak}
+out["s"] = time.perf_counter() - t0
+out["rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps(out))
+"""
+
+
+def child(what: str, until: float, keep: str, log: str) -> dict[str, float]:
+    p = subprocess.run(
+        [sys.executable, "-c", _CHILD, what, str(until), keep, log],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if p.returncode != 0:
+        raise SystemExit(f"bench_memory: the {what} child failed:\n{p.stderr}")
+    out: dict[str, float] = json.loads(p.stdout)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=10.0, help="the longer run (sim time)")
+    ap.add_argument("--no-log", action="store_true", help="run without writing a log")
+    args = ap.parse_args()
+    long_s = args.minutes * 60
+    # the shorter run: long enough that a keep="none" run compacts several times
+    short_s = min(max(long_s / 10, 120.0), long_s / 2)
+    with tempfile.TemporaryDirectory() as d:
+        print(f"canonical agent, sim backend, {'no log' if args.no_log else 'with a log'}")
+        print(f"{'keep':6} {'sim s':>7} {'steps':>8} {'run s':>7} {'peak MB':>8}   MB/hour")
+        last_log = ""
+        for keep in ("all", "none"):
+            peaks = []
+            for until in (short_s, long_s):
+                log = "" if args.no_log else os.path.join(d, f"{keep}{until:g}.mcap")
+                r = child("run", until, keep, log)
+                peaks.append(r["rss_mb"])
+                slope = ""
+                if len(peaks) == 2:
+                    slope = f"{(peaks[1] - peaks[0]) / (long_s - short_s) * 3600:9.1f}"
+                print(
+                    f"{keep:6} {until:>7g} {r['steps']:>8.0f} {r['s']:>7.1f} "
+                    f"{r['rss_mb']:>8.1f} {slope}"
+                )
+                last_log = log
+        if last_log:
+            r = child("replay", 0.0, "", last_log)
+            print(
+                f"replay of the {long_s:g} s keep='none' log: {r['steps']:.0f} steps, "
+                f"{r['divergences']:.0f} divergences, held at most {r['held']:.0f} "
+                f"recomputed outputs, peak {r['rss_mb']:.1f} MB (the reader's index of "
+                f"every record included), {r['s']:.1f} s"
+            )
+
+
+if __name__ == "__main__":
+    main()
