@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 import threading
 from dataclasses import dataclass
@@ -206,6 +207,15 @@ class Pipeline:
 
         parse_keep(keep)
         runner = get_backend(backend)
+        # A backend written before run(keep=...) keeps every record: it runs with the
+        # default and is refused anything else, by name.
+        extra: dict[str, Any] = {}
+        if "keep" in inspect.signature(runner).parameters:
+            extra["keep"] = keep
+        elif keep != "all":
+            raise ConfigError(
+                f"run: the {backend!r} backend keeps every record and takes no keep={keep!r}"
+            )
         ir = self.compile()
         if log is not None:  # replay finds program files relative to the log, too
             ir = ir.with_log_dir(os.path.dirname(os.path.abspath(log)))
@@ -221,7 +231,7 @@ class Pipeline:
             log_options=log_options,
             max_wait=max_wait,
             clock=clock,
-            keep=keep,
+            **extra,
         )
 
     def __repr__(self) -> str:

@@ -356,3 +356,19 @@ def test_a_long_logged_run_that_keeps_nothing_runs_in_flat_memory(tmp_path: Path
     assert rl["steps"] == 10 * rs["steps"]
     # Arm's outputs since Watch's last step (1000 / 50 Hz) and its Window(size=4), +1
     assert rl["held"] == rs["held"] == 25
+
+
+def test_a_backend_without_keep_runs_with_the_default_and_refuses_others(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import retriever._backends as backends
+    from retriever._sim import run_sim
+
+    def older(pipe: Any, ir: Any, *, until: float, **options: Any) -> Any:
+        """A backend written before keep= (its parameters do not name it)."""
+        return run_sim(pipe, ir, until=until, **options)
+
+    monkeypatch.setattr(backends, "get_backend", lambda name: older)
+    assert canonical.build().run(backend="old", until=1.0).kept_all
+    with pytest.raises(ConfigError, match=r"the 'old' backend keeps every record .* keep='none'"):
+        canonical.build().run(backend="old", until=1.0, keep="none")
