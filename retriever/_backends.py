@@ -7,6 +7,7 @@ be added through the ``retriever.backends`` entry-point group.
 from __future__ import annotations
 
 import importlib
+import inspect
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -18,7 +19,7 @@ if TYPE_CHECKING:
     from ._result import RunResult
     from ._time import Clock
 
-__all__ = ["BACKENDS", "Backend", "get_backend"]
+__all__ = ["BACKENDS", "Backend", "get_backend", "takes_keep"]
 
 
 class Backend(Protocol):
@@ -66,6 +67,12 @@ def _all() -> dict[str, str]:
     for ep in entry_points(group="retriever.backends"):
         found.setdefault(ep.name, ep.value)
     return found
+
+
+def takes_keep(runner: Backend) -> bool:
+    """Whether a backend's entry point takes ``keep`` (one written before it keeps
+    every record)."""
+    return "keep" in inspect.signature(runner).parameters
 
 
 def get_backend(name: str) -> Backend:

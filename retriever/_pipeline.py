@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import os
 import threading
 from dataclasses import dataclass
@@ -202,7 +201,7 @@ class Pipeline:
         ``keep``: the records a run keeps in memory — ``"all"`` (default), ``"none"`` or
         ``"last:N"``; with a log the others are read back from it (docs/design.md §7,
         :class:`~retriever.RunResult`)."""
-        from ._backends import get_backend
+        from ._backends import get_backend, takes_keep
         from ._result import parse_keep
 
         parse_keep(keep)
@@ -210,7 +209,7 @@ class Pipeline:
         # A backend written before run(keep=...) keeps every record: it runs with the
         # default and is refused anything else, by name.
         extra: dict[str, Any] = {}
-        if "keep" in inspect.signature(runner).parameters:
+        if takes_keep(runner):
             extra["keep"] = keep
         elif keep != "all":
             raise ConfigError(

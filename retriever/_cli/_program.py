@@ -65,9 +65,13 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     args.doing = f"while loading the program {args.program}"
     pipe = load_program(args.program)
     args.doing = f"while running {args.program}"
+    from .._backends import get_backend, takes_keep
+
     keep = args.keep
     if keep is None:  # the summary needs no records: only the last one, or the log
-        keep = "none" if args.log is not None else "last:1"
+        keep = "all"
+        if takes_keep(get_backend(args.backend)):
+            keep = "none" if args.log is not None else "last:1"
     res = pipe.run(backend=args.backend, until=args.until, log=args.log, seed=args.seed, keep=keep)
     text = res.summary()
     stopped = res.stats.get("stopped_by")
@@ -177,7 +181,7 @@ def add_commands(sub: Any) -> None:
         default=None,
         metavar="all|none|last:N",
         help="step records kept in memory during the run (default: none with --log, "
-        "else last:1; the summary needs no more)",
+        "else last:1, the summary needs no more; all on a backend without keep)",
     )
     p.set_defaults(fn=cmd_run, error_exit=EXIT_FAILED, code_exit=EXIT_FAILED)
     setattr(p, "error", _exit_1(p))  # noqa: B010 - argparse calls self.error

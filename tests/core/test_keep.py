@@ -6,6 +6,7 @@ same records back. Memory is measured in subprocesses (peak RSS of a whole run).
 
 from __future__ import annotations
 
+import io
 import json
 import subprocess
 import sys
@@ -372,3 +373,12 @@ def test_a_backend_without_keep_runs_with_the_default_and_refuses_others(
     assert canonical.build().run(backend="old", until=1.0).kept_all
     with pytest.raises(ConfigError, match=r"the 'old' backend keeps every record .* keep='none'"):
         canonical.build().run(backend="old", until=1.0, keep="none")
+    # retriever run's default keep is the backend's default there
+    from retriever._cli import main
+
+    out = io.StringIO()
+    assert (
+        main(["run", "deploy/agents/canonical.py", "--until", "1", "--backend", "old"], out=out)
+        == 0
+    )
+    assert "controller_flow" in out.getvalue()
