@@ -382,3 +382,38 @@ def test_a_backend_without_keep_runs_with_the_default_and_refuses_others(
         == 0
     )
     assert "controller_flow" in out.getvalue()
+
+
+class Count(Source):
+    def step(self, inp: Any) -> int:
+        return self.tick
+
+
+class Sum(Flow):
+    def step(self, inp: Any) -> int:
+        return sum(inp.ticks)
+
+
+def test_every_sim_loop_compacts_the_same(
+    small_compaction: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from retriever._sim import SimRunner
+
+    kw: dict[str, Any] = {"until": 30.0, "semantics": "arrival", "events": [(12.5, "teleop_event")]}
+    full = canonical.build().run(**kw)
+    last = canonical.build().run(keep="last:40", **kw)
+    assert [r.trace_key() for r in last.steps()] == full.trace()[-40:]
+    assert last.counts == full.counts
+
+    def build() -> Pipeline:  # 997 Hz and 101 Hz: no small calendar, the heap loop runs
+        with Pipeline("Heap") as p:
+            (Count(name="ticks") @ Rate(hz=997)).then(
+                Sum(name="sum") @ Rate(hz=101), sync=Window(size=12)
+            )
+        return p
+
+    monkeypatch.setattr(SimRunner, "CALENDAR_MAX", 10)
+    full = build().run(until=20.0)
+    last = build().run(until=20.0, keep="last:25")
+    assert [r.trace_key() for r in last.steps()] == full.trace()[-25:]
+    assert last.counts == full.counts
