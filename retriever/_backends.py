@@ -7,6 +7,7 @@ be added through the ``retriever.backends`` entry-point group.
 from __future__ import annotations
 
 import importlib
+import inspect
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -18,7 +19,7 @@ if TYPE_CHECKING:
     from ._result import RunResult
     from ._time import Clock
 
-__all__ = ["BACKENDS", "Backend", "get_backend"]
+__all__ = ["BACKENDS", "OPTIONAL", "Backend", "get_backend", "optional_options", "takes"]
 
 
 class Backend(Protocol):
@@ -32,7 +33,9 @@ class Backend(Protocol):
     ``RawStep`` records and ``open_log`` for the log) and schedule its steps; they do
     not re-implement selection, resolution, publishing or recording. An option that
     has no meaning for a backend is refused with a ``ConfigError`` naming it, never
-    silently ignored — except ``max_wait`` on the sim, where it is vacuous.
+    silently ignored — except ``max_wait`` on the sim, where it is vacuous. ``keep``
+    ("all", "none", "last:N"): the records kept in memory; the engine's ``keep=`` and
+    ``compact()``, called when ``len(raw)`` reaches ``compact_at``, implement it.
     """
 
     def __call__(
@@ -49,6 +52,7 @@ class Backend(Protocol):
         log_options: dict[str, Any] | None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        keep: str = "all",
     ) -> RunResult: ...
 
 
@@ -64,6 +68,30 @@ def _all() -> dict[str, str]:
     for ep in entry_points(group="retriever.backends"):
         found.setdefault(ep.name, ep.value)
     return found
+
+
+#: Run options a backend may leave out of its entry point, each with the value that
+#: asks for nothing (``keep="all"``: every record, what a backend without it does).
+OPTIONAL: dict[str, Any] = {"keep": "all", "viewer": None}
+
+
+def takes(runner: Backend, option: str) -> bool:
+    """Whether a backend's entry point takes the optional run ``option``."""
+    return option in inspect.signature(runner).parameters
+
+
+def optional_options(runner: Backend, name: str, **given: Any) -> dict[str, Any]:
+    """The optional run options (:data:`OPTIONAL`) to pass to backend ``name``: those
+    its entry point takes. One it does not take is refused by name unless it has the
+    value that asks for nothing."""
+    out: dict[str, Any] = {}
+    for option, value in given.items():
+        if takes(runner, option):
+            out[option] = value
+        elif value is not OPTIONAL[option] and value != OPTIONAL[option]:
+            shown = repr(value) if isinstance(value, str) else f"a {type(value).__name__}"
+            raise ConfigError(f"run: the {name!r} backend takes no {option}= (given {shown})")
+    return out
 
 
 def get_backend(name: str) -> Backend:

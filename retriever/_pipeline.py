@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import os
 import threading
 from dataclasses import dataclass
@@ -187,6 +186,7 @@ class Pipeline:
         log_options: dict[str, Any] | None = None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        keep: str = "all",
         viewer: Any = None,
     ) -> RunResult:
         """Run the program until logical time ``until`` (s, half-open: every tick with
@@ -199,21 +199,19 @@ class Pipeline:
         ``clock`` (live only): the time source, :data:`~retriever.OS_CLOCK` by default — a
         :class:`~retriever.VirtualClock` runs a live backend in virtual time (tests).
         The sim backend is virtual time by construction and takes no clock.
-        ``viewer`` (live only): a :class:`retriever.log.LiveViewer` serving the run to
-        Foxglove (docs/foxglove.md)."""
-        from ._backends import get_backend
+        ``keep``: the records a run keeps in memory — ``"all"`` (default), ``"none"`` or
+        ``"last:N"``; with a log the others are read back from it (docs/design.md §7,
+        :class:`~retriever.RunResult`). ``viewer`` (live only): a
+        :class:`retriever.log.LiveViewer` serving the run to Foxglove (docs/foxglove.md)."""
+        from ._backends import get_backend, optional_options
+        from ._result import parse_keep
 
+        parse_keep(keep)
         runner = get_backend(backend)
+        extra = optional_options(runner, backend, keep=keep, viewer=viewer)
         ir = self.compile()
         if log is not None:  # replay finds program files relative to the log, too
             ir = ir.with_log_dir(os.path.dirname(os.path.abspath(log)))
-        extra: dict[str, Any] = {}
-        if viewer is not None:
-            if "viewer" not in inspect.signature(runner).parameters:
-                raise ConfigError(
-                    f"run: backend {backend!r} cannot serve a live viewer; use backend='trio'"
-                )
-            extra["viewer"] = viewer
         return runner(
             self,
             ir,

@@ -78,9 +78,21 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
         host, port = args.foxglove
         viewer = LiveViewer(host, port)
         print(f"foxglove: serving the run on {viewer.url()}", file=sys.stderr)
+    from .._backends import get_backend, takes
+
+    keep = args.keep
+    if keep is None:  # the summary needs no records: only the last one, or the log
+        keep = "all"
+        if takes(get_backend(args.backend), "keep"):
+            keep = "none" if args.log is not None else "last:1"
     try:
         res = pipe.run(
-            backend=args.backend, until=args.until, log=args.log, seed=args.seed, viewer=viewer
+            backend=args.backend,
+            until=args.until,
+            log=args.log,
+            seed=args.seed,
+            keep=keep,
+            viewer=viewer,
         )
     finally:
         if viewer is not None:
@@ -168,6 +180,17 @@ def _host_port(text: str) -> tuple[str, int]:
     return host.strip("[]") or "127.0.0.1", n
 
 
+def _keep(text: str) -> str:
+    from .._errors import ConfigError
+    from .._result import parse_keep
+
+    try:
+        parse_keep(text)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("run: ")) from None
+    return text
+
+
 def _exit_1(parser: argparse.ArgumentParser) -> Any:
     def error(message: str) -> NoReturn:
         parser.print_usage(sys.stderr)
@@ -210,6 +233,14 @@ def add_commands(sub: Any) -> None:
         metavar="HOST:PORT",
         help="serve the run live to Foxglove on the WebSocket protocol (default "
         "127.0.0.1:8765; live backends only; docs/foxglove.md)",
+    )
+    p.add_argument(
+        "--keep",
+        type=_keep,
+        default=None,
+        metavar="all|none|last:N",
+        help="step records kept in memory during the run (default: none with --log, "
+        "else last:1, the summary needs no more; all on a backend without keep)",
     )
     p.set_defaults(fn=cmd_run, error_exit=EXIT_FAILED, code_exit=EXIT_FAILED)
     setattr(p, "error", _exit_1(p))  # noqa: B010 - argparse calls self.error

@@ -284,7 +284,7 @@ def test_run_foxglove_serves_a_trio_run_and_refuses_the_sim(cli, capsys):
     assert "foxglove: serving the run on ws://127.0.0.1:" in capsys.readouterr().err
     code, _ = cli("run", prog, "--until", "0.3", "--foxglove", "127.0.0.1:0")
     assert code == 1
-    assert "backend 'sim' cannot serve a live viewer" in capsys.readouterr().err
+    assert "the 'sim' backend takes no viewer= (given a LiveViewer)" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:  # argparse: a usage error
         cli("run", prog, "--until", "0.3", "--backend", "trio", "--foxglove", "host:99999")
     assert e.value.code == 1
