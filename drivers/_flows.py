@@ -66,6 +66,7 @@ class StateSource(Source):
     outputs = ("out", "stats")
     output_types = {"out": State}
     blocking = True
+    replays = False  # replay takes its outputs from the log: it reads hardware
 
     def __init__(
         self, driver: Driver, *, tolerate: int = 0, stats_period: float | None = 1.0
@@ -133,6 +134,7 @@ class CommandSink(ActuatorFlow):
     """
 
     realtime = True
+    replays = False  # replay takes its outputs from the log: it writes to hardware
 
     def __init__(
         self, driver: Driver, *, realtime: bool = True, max_missed: int | None = None
@@ -192,9 +194,6 @@ class CommandSink(ActuatorFlow):
 
 def replay_flows(pipe: Pipeline) -> list[str]:
     """Names of the flows replay can re-execute without hardware: every flow except
-    sources and the driver flows (whose outputs replay then takes from the log)."""
-    return [
-        f.name
-        for f in pipe.flows
-        if not f.is_source and not isinstance(f, (StateSource, CommandSink))
-    ]
+    sources and the driver flows (``replays = False``: replay takes their outputs from
+    the log). This is replay's default selection."""
+    return [f.name for f in pipe.flows if not f.is_source and f.replays]

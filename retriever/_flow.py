@@ -237,7 +237,9 @@ class Flow(_Producer, metaclass=_FlowMeta):
       ``output_types`` / ``input_types`` — {name: type} checked at compile time;
       ``actuator`` — stops stepping while a safety fault is latched; ``realtime``,
       ``blocking`` — live-backend placement; ``max_rate_hz`` — fastest rate the
-      flow's device supports (validated against its clock).
+      flow's device supports (validated against its clock); ``replays`` — False for a
+      flow that talks to hardware: replay then takes its outputs from the log unless
+      asked by name to re-execute it.
     """
 
     outputs: ClassVar[tuple[str, ...]] = ("out",)
@@ -250,6 +252,7 @@ class Flow(_Producer, metaclass=_FlowMeta):
     blocking: ClassVar[bool] = False
     max_rate_hz: ClassVar[float | None] = None
     is_source: ClassVar[bool] = False
+    replays: ClassVar[bool] = True
 
     clock: Rate | Trigger | None
     _name: str | None

@@ -171,24 +171,49 @@ class _Trace:
         return m
 
 
+class FromLog(Flow):
+    """Stands in, in a program rebuilt from a log, for a flow replay cannot rebuild
+    (its constructor arguments were not recorded, or its class cannot be imported).
+    It has the recorded flow's name, clock and outputs; replay takes its outputs from
+    the log and refuses to re-execute it, saying ``why``."""
+
+    replays = False
+
+    def __init__(self, why: str) -> None:
+        self.why = why
+
+    def step(self, inp: Any) -> Any:
+        raise ConfigError(f"flow {self.name}: replay cannot re-execute it: {self.why}")
+
+
+def _rebuild_problem(f: Any) -> str | None:
+    if f.args is None:
+        return "its constructor arguments were not JSON-serializable"
+    if "<locals>" in f.class_path:
+        return f"its class {f.class_path} is defined inside a function"
+    return None
+
+
 def pipeline_from_ir(ir: GraphIR) -> Pipeline:
     """Rebuild a program from its IR: classes by path, the recorded constructor
-    arguments, clocks, and edges in declaration order."""
+    arguments, clocks, and edges in declaration order. A flow that cannot be rebuilt
+    becomes a :class:`FromLog` stand-in (its outputs come from the log)."""
     from ._clocks import clock_from_json
     from ._sync import policy_from_json
 
     flows: dict[str, Flow] = {}
     for f in ir.flows:
-        if f.args is None:
-            raise ConfigError(
-                f"flow {f.name}: cannot rebuild it from the log because its constructor "
-                "arguments were not JSON-serializable; pass the pipeline to replay()"
+        assert f.clock is not None
+        why = _rebuild_problem(f)
+        if why is not None:
+            stand_in: Any = type(
+                FromLog.__name__,
+                (FromLog,),
+                {"outputs": f.outputs, "emits": f.emits, "is_source": f.source},
             )
-        if "<locals>" in f.class_path:
-            raise ConfigError(
-                f"flow {f.name}: class {f.class_path} is defined inside a function and "
-                "cannot be imported; pass the pipeline to replay()"
-            )
+            flows[f.name] = stand_in(why, name=f.name, log=f.log) @ clock_from_json(f.clock)
+            continue
+        assert f.args is not None  # _rebuild_problem said so
         cls = import_object(f.class_path)
         if not (isinstance(cls, type) and issubclass(cls, Flow)):
             raise ConfigError(
@@ -196,7 +221,6 @@ def pipeline_from_ir(ir: GraphIR) -> Pipeline:
             )
         make: Any = cls  # the metaclass takes name= and log=
         inst = make(*f.args["args"], name=f.name, log=f.log, **f.args["kwargs"])
-        assert f.clock is not None
         flows[f.name] = inst @ clock_from_json(f.clock)
     with Pipeline(ir.name) as pipe:
         for name in (f.name for f in ir.flows):
@@ -210,10 +234,22 @@ def pipeline_from_ir(ir: GraphIR) -> Pipeline:
     return pipe
 
 
+def replays(f: Flow) -> bool:
+    """Whether replay re-executes ``f`` by default: every flow but the sources and
+    those whose outputs come from the log (``replays = False``: hardware-facing flows
+    and :class:`FromLog` stand-ins)."""
+    return not f.is_source and f.replays
+
+
 def _swap_in(original: Flow, repl: Flow | type | str) -> Flow:
     if isinstance(repl, str):
         repl = import_object(repl)
     if isinstance(repl, type):
+        if isinstance(original, FromLog):  # no recorded arguments to build it with
+            raise ConfigError(
+                f"swap for {original.name}: {original.why}, so a class cannot be built "
+                "with them; swap in a Flow instance"
+            )
         args, kwargs = original._init_args
         repl = repl(*args, name=original.name, **kwargs)
     if not isinstance(repl, Flow):
@@ -242,7 +278,7 @@ def replay(
     ``pipeline``: the program (default: rebuilt from the recorded IR — from a log,
     only from the places docs/replay.md "Which code replay runs" trusts, unless
     ``trust_log``; a name that is not a Flow class is never called). ``flows``: names
-    to re-execute (default: every non-source flow). ``swap``: {name: Flow instance,
+    to re-execute (default: every flow :func:`replays` selects). ``swap``: {name: Flow instance,
     class or "pkg.mod:Class"} runs a different flow on the recorded inputs
     (counterfactual replay). ``until``: stop at this tag time (s). ``progress`` is
     called with the number of records read so far, every 1000 records (from a log,
@@ -262,13 +298,17 @@ def replay(
     for name in recorded - set(by_name):
         raise ConfigError(f"replay: the log has flow {name!r}, which the pipeline lacks")
     if flows is None:
-        chosen = {n for n, f in by_name.items() if not f.is_source and n in recorded}
+        chosen = {n for n, f in by_name.items() if replays(f) and n in recorded}
     else:
         chosen = set(flows)
         for n in sorted(chosen - set(by_name)):
             raise ConfigError(
                 f"replay: no flow {n!r} to re-execute; flows: {', '.join(sorted(by_name))}"
             )
+        for n in sorted(chosen):
+            f = by_name[n]
+            if isinstance(f, FromLog) and n not in (swap or {}):
+                raise ConfigError(f"replay: flow {n!r} cannot be re-executed: {f.why}")
     for name, repl in (swap or {}).items():
         if name not in by_name:
             raise ConfigError(f"replay: cannot swap {name!r}: no such flow")

@@ -143,7 +143,7 @@ def _write_divergence(out: TextIO, d: Any) -> None:
 def cmd_replay(args: argparse.Namespace, out: TextIO) -> int:
     from .._logprogram import pipeline_from_log
     from .._program import load_program
-    from .._replay import replay
+    from .._replay import FromLog, replay, replays
 
     reader = open_log(args.log)
     ir = reader.ir
@@ -173,7 +173,12 @@ def cmd_replay(args: argparse.Namespace, out: TextIO) -> int:
     args.doing = f"while replaying {args.log}"
     until_ns = ns(args.until)
     # What replay() will read: the records of the flows it re-executes.
-    chosen = set(flows) if flows is not None else {f.name for f in ir.flows if not f.source}
+    recorded = {f.name for f in ir.flows}
+    chosen = (
+        set(flows)
+        if flows is not None
+        else {f.name for f in pipeline.flows if replays(f) and f.name in recorded}
+    )
     total = reader.step_count(chosen | set(swaps), end_ns=until_ns)
     err = sys.stderr
     show = args.progress or (err.isatty() and total >= 10_000)
@@ -205,6 +210,9 @@ def cmd_replay(args: argparse.Namespace, out: TextIO) -> int:
     if bar is not None:
         bar.close(total)
     out.write(f"re-executed flows: {', '.join(rep.flows) or 'none'}\n")
+    for f in pipeline.flows:
+        if isinstance(f, FromLog) and f.name not in rep.flows:
+            out.write(f"from the log: {f.name} ({f.why})\n")
     if rep.steps == 0:
         out.write("note: the log holds no steps of these flows; nothing was compared\n")
     out.write(f"{rep.steps} steps, {len(rep.divergences)} divergences\n")
