@@ -66,7 +66,11 @@ def _all() -> dict[str, str]:
 
 
 def get_backend(name: str) -> Backend:
-    table = _all()
+    # A built-in name wins over an entry point of the same name (see _all), so only
+    # other names pay for the entry-point scan (~1 ms: it reads every installed
+    # package's metadata, on each run).
+    target = BACKENDS.get(name)
+    table = BACKENDS if target is not None else _all()
     target = table.get(name)
     if target is None:
         raise ConfigError(f"unknown backend {name!r}; available: {', '.join(sorted(table))}")
