@@ -47,8 +47,8 @@ def flow_seed(seed: int, name: str, purpose: str = "rng") -> np.random.SeedSeque
 
 
 class StepState:
-    """What the runtime provides to a flow's step: the tick's logical time (s) and
-    index, the flow's generator, the events emitted so far (None outside a step), the
+    """What the runtime provides to a flow's step: the tick's logical time (ns; ``now``
+    is it in seconds) and index, the flow's generator, the events emitted so far (None outside a step), the
     source of ``inp.meta`` and the fault reporter. Backends and replay write these
     fields; flows read them through their properties."""
 
@@ -57,28 +57,31 @@ class StepState:
         "meta_inp",
         "meta_sels",
         "meta_src",
-        "meta_t",
-        "now",
         "plain_meta",
         "report",
         "rng",
+        "t_ns",
         "tick",
     )
 
     def __init__(self, rng: np.random.Generator | None = None) -> None:
-        self.now = 0.0
+        self.t_ns = 0  # written once per step; divided into seconds only when read
         self.tick = 0
         self.rng = np.random.default_rng(0) if rng is None else rng
         self.events: list[str] | None = None
         # inp.meta of the step that got ``meta_inp``: built by ``meta_src`` = (builder,
-        # *args) when set, else by ``plain_meta(meta_sels, meta_t)`` (the generated
+        # *args) when set, else by ``plain_meta(meta_sels, t_ns)`` (the generated
         # steps set only these, allocating nothing).
         self.meta_inp: Any = None
         self.meta_src: tuple[Any, ...] | None = None
         self.meta_sels: Any = None
-        self.meta_t = 0
         self.plain_meta: Callable[[Any, int], Any] | None = None
         self.report: Callable[[str, str], None] | None = None
+
+    @property
+    def now(self) -> float:
+        """The tick's logical time in seconds."""
+        return self.t_ns / 1e9
 
 
 class _FlowMeta(type):
@@ -127,7 +130,7 @@ class Inputs(tuple[Any, ...]):
                 m = src[0](*src[1:])
             else:
                 assert ctx.plain_meta is not None
-                m = ctx.plain_meta(ctx.meta_sels, ctx.meta_t)
+                m = ctx.plain_meta(ctx.meta_sels, ctx.t_ns)
             d["_meta"] = m
         return m
 
@@ -295,7 +298,7 @@ class Flow(_Producer, metaclass=_FlowMeta):
     @property
     def now(self) -> float:
         """Logical time of this tick, in seconds (the runtime's clock, never the OS's)."""
-        return self._ctx.now
+        return self._ctx.t_ns / 1e9
 
     @property
     def tick(self) -> int:

@@ -54,7 +54,7 @@ def call_step(
         inp.meta = meta
     else:
         ctx.meta_inp, ctx.meta_src = inp, meta  # built into PortMeta when inp.meta is read
-    ctx.now = t_ns / 1e9
+    ctx.t_ns = t_ns
     ctx.tick = tick
     events: list[str] = []
     ctx.events = events

@@ -192,10 +192,13 @@ class SimRunner:
 
     def _run_calendar(self, h: int, w0: list[Any], w1: list[Any], start: int) -> None:
         heap, until = self._heap, self.until_ns
+        # (offset, the step functions due then): one attribute read less per step
+        w0 = [(off, tuple(rt.fast for rt in rts)) for off, rts in w0]
+        w1 = [(off, tuple(rt.fast for rt in rts)) for off, rts in w1]
         base, entries = 0, w0
         refreeze = self.REFREEZE
         while True:
-            for off, rts in entries:
+            for off, steps in entries:
                 t = base + off
                 if t >= until:
                     self._events_before(until << MICRO_BITS)
@@ -203,8 +206,8 @@ class SimRunner:
                 key = t << MICRO_BITS
                 if heap and heap[0][0] <= key:  # events first, the same tag included
                     self._events_before(key + 1)
-                for rt in rts:
-                    rt.fast(key, t)
+                for step in steps:
+                    step(key, t)
             base = start if entries is w0 else base + h
             entries = w1
             if len(self.raw) >= refreeze:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from bisect import bisect_right
 from collections.abc import Callable
+from string import Template
 from typing import Any
 
 import numpy as np
@@ -23,18 +24,24 @@ __all__ = ["make_plain_step"]
 # and compiled as the engine's publisher for every other step of such a flow
 # (make_out_publisher). Inputs: tick, key, t_ns, sels, ret (None: no output), evs
 # (None or the events), detail, late, out_key (None: the declared latency decides).
-_PUBLISH = """\
+# The $-fields are the flow's constants: the publisher reads them from its bindings
+# (_PUBLISHER_CONSTS); a generated step has them as literals (_step_consts), so the
+# compiler drops the branches they decide. $order: check that the output tag does not
+# go back; only a tag the backend measured can (a computed one is monotone: ticks
+# increase, the latency is fixed or "asap" is never before the previous output).
+_PUBLISH = Template("""\
     out_rec = None
     if ret is not None or evs:
         if out_key is None:
-            out_key = key + 1 if zero_lat else out_key_of(rt, key, t_ns)
+            out_key = key + 1 if $zero_lat else out_key_of(rt, key, t_ns)
         if ret is not None:
-            if type(ret) is ndarray and not checks:
-                ret.flags.writeable = False  # outputs are immutable
-            elif checks or type(ret) not in plain:
-                ret = checked(rt, "out", ret, key, tick)  # containers, NaN, chunk edges
+            if $checks or type(ret) not in plain:
+                if type(ret) is ndarray and not $checks:
+                    ret.flags.writeable = False  # outputs are immutable
+                else:
+                    ret = checked(rt, "out", ret, key, tick)  # containers, NaN, chunk edges
             if ret is not dropped:
-                if okeys and out_key < okeys[-1]:
+                if $order and okeys and out_key < okeys[-1]:
                     raise AssertionError(f"stream {out.name}: tags must not decrease")
                 out_rec = len(okeys)
                 ovals.append(ret)
@@ -48,7 +55,7 @@ _PUBLISH = """\
     raw_append(rec)
     if runner.writer is not None:  # read each time: a live backend attaches it late
         runner._log_step(rec)
-"""
+""")
 
 _BIND = """\
     out = rt.out_stream
@@ -56,15 +63,18 @@ _BIND = """\
     raw_append = runner.raw.append
     emit, checked, out_key_of = runner.emit_event, runner.checked, runner.out_key
     taps = runner.taps  # filled in place by realtime processes (see _rtproc)
-    zero_lat, checks, index = rt.zero_latency, rt.checks, rt.index
+    index = rt.index
 """
+
+_PUBLISHER_CONSTS = {"zero_lat": "zero_lat", "checks": "checks", "order": "True"}
 
 _PUBLISHER = (
     "def make(rt, runner):\n"
     + _BIND
+    + "    zero_lat, checks = rt.zero_latency, rt.checks\n"
     + "    def publish_out(tick, key, t_ns, sels, ret, evs, detail=None, late=None,"
     + " out_key=None):\n"
-    + "".join("    " + line + "\n" for line in _PUBLISH.splitlines())
+    + "".join("    " + line + "\n" for line in _PUBLISH.substitute(_PUBLISHER_CONSTS).splitlines())
     + "    return publish_out\n"
 )
 
@@ -76,7 +86,6 @@ def make(rt, runner, inputs, LazyMeta):
     user_step = flow.step
     inputs_cls = rt.inputs_cls
     sup = runner.supervisor
-    actuator = rt.actuator
     events = []
     ctx.plain_meta = lambda sels, t_ns: LazyMeta(rt, sels, t_ns, None)
 """
@@ -85,7 +94,7 @@ def make(rt, runner, inputs, LazyMeta):
     def step(key, t_ns):
         tick = rt.ticks
         rt.ticks = tick + 1
-        if actuator and sup.stop_key <= key:
+        if {actuator} and sup.stop_key <= key:
             runner._skip(rt, tick, key, "safety_latched", {nones}, None)
             return
 {select}
@@ -94,8 +103,7 @@ def make(rt, runner, inputs, LazyMeta):
         ctx.meta_inp = inp  # inp.meta: ctx.plain_meta(sels, t_ns), built if read
         ctx.meta_src = None
         ctx.meta_sels = sels
-        ctx.meta_t = t_ns
-        ctx.now = t_ns / 1e9
+        ctx.t_ns = t_ns  # self.now: divided when read
         ctx.tick = tick
         ctx.events = events  # reused: copied into the record only when not empty
         try:
@@ -111,19 +119,17 @@ def make(rt, runner, inputs, LazyMeta):
             evs = events[:]
             events.clear()
         detail = late = out_key = None
-"""
-    + "".join(
-        "    " + line.replace("{", "{{").replace("}", "}}") + "\n" for line in _PUBLISH.splitlines()
-    )
-    + """
+{publish}
     return step
 """
 )
 
+# Input i at tag ``key``: the newest message with tag <= key (Latest). Usually that is
+# the last one, or the one before it when the producer already ran at this tag.
 _SELECT = """\
         n{i} = len(k{i})
         if n{i} and k{i}[-1] > key:
-            n{i} = bisect_right(k{i}, key)
+            n{i} = n{i} - 1 if n{i} > 1 and k{i}[-2] <= key else bisect_right(k{i}, key)
         if n{i}:
             n{i} -= 1
             v{i} = vs{i}[n{i}]
@@ -132,25 +138,33 @@ _SELECT = """\
             v{i} = d{i}
 """
 
-_FACTORIES: dict[int, Callable[..., Callable[[int, int], None]]] = {}
+_FACTORIES: dict[tuple[int, bool, bool, bool], Callable[..., Callable[[int, int], None]]] = {}
 
 
-def _factory(nports: int) -> Callable[..., Callable[[int, int], None]]:
-    fn = _FACTORIES.get(nports)
+def _factory(
+    nports: int, actuator: bool, checks: bool, zero_lat: bool
+) -> Callable[..., Callable[[int, int], None]]:
+    spec = (nports, actuator, checks, zero_lat)
+    fn = _FACTORIES.get(spec)
     if fn is None:
         bind = "".join(f"    k{i}, vs{i}, d{i} = inputs[{i}]\n" for i in range(nports))
         select = "".join(_SELECT.format(i=i) for i in range(nports))
         tup = lambda name: "".join(f"{name}{i}, " for i in range(nports))  # noqa: E731
+        consts = {"zero_lat": repr(zero_lat), "checks": repr(checks), "order": "False"}
+        publish = _PUBLISH.substitute(consts)
         src = _TEMPLATE.format(
+            actuator=repr(actuator),
             bind=bind,
             select=select,
             sels=tup("n"),
             vals=tup("v"),
             nones="(" + "None, " * nports + ")",
+            publish="".join("    " + line + "\n" for line in publish.splitlines()),
         )
         ns = _namespace()
-        exec(compile(src, f"<retriever plain step, {nports} inputs>", "exec"), ns)
-        fn = _FACTORIES[nports] = ns["make"]
+        name = f"<retriever plain step, {nports} inputs, {actuator=} {checks=} {zero_lat=}>"
+        exec(compile(src, name, "exec"), ns)
+        fn = _FACTORIES[spec] = ns["make"]
     return fn
 
 
@@ -183,4 +197,5 @@ def make_out_publisher(rt: Any, runner: Any) -> Callable[..., None]:
 def make_plain_step(rt: Any, runner: Any, lazy_meta: type) -> Callable[[int, int], None]:
     """A step function for ``rt`` (see module docstring)."""
     inputs = tuple((s.keys, s.values, d) for s, d in rt.plain_inputs)
-    return _factory(len(inputs))(rt, runner, inputs, lazy_meta)
+    make = _factory(len(inputs), rt.actuator, rt.checks, rt.zero_latency)
+    return make(rt, runner, inputs, lazy_meta)
