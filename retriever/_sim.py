@@ -197,13 +197,14 @@ class SimRunner:
         w1 = [(off, tuple(rt.fast for rt in rts)) for off, rts in w1]
         base, entries = 0, w0
         refreeze = self.REFREEZE
+        mb = MICRO_BITS
         while True:
             for off, steps in entries:
                 t = base + off
                 if t >= until:
                     self._events_before(until << MICRO_BITS)
                     return
-                key = t << MICRO_BITS
+                key = t << mb
                 if heap and heap[0][0] <= key:  # events first, the same tag included
                     self._events_before(key + 1)
                 for step in steps:

@@ -24,15 +24,16 @@ __all__ = ["make_plain_step"]
 # and compiled as the engine's publisher for every other step of such a flow
 # (make_out_publisher). Inputs: tick, key, t_ns, sels, ret (None: no output), evs
 # (None or the events), detail, late, out_key (None: the declared latency decides).
-# The $-fields are the flow's constants: the publisher reads them from its bindings
-# (_PUBLISHER_CONSTS); a generated step has them as literals (_step_consts), so the
-# compiler drops the branches they decide. $order: check that the output tag does not
-# go back; only a tag the backend measured can (a computed one is monotone: ticks
-# increase, the latency is fixed or "asap" is never before the previous output).
+# The $-fields are what the publisher decides at run time (_PUBLISHER_FIELDS) and a
+# generated step knows when it is made: there they are literals, so the compiler drops
+# the branches they decide. $unset: out_key is None (a generated step always computes
+# it). $order: check that the output tag does not go back; only a tag the backend
+# measured can (a computed one is monotone: ticks increase, the latency is fixed, and
+# "asap" is never before the previous output). Only a checked output can be dropped.
 _PUBLISH = Template("""\
     out_rec = None
     if ret is not None or evs:
-        if out_key is None:
+        if $unset:
             out_key = key + 1 if $zero_lat else out_key_of(rt, key, t_ns)
         if ret is not None:
             if $checks or type(ret) not in plain:
@@ -40,7 +41,7 @@ _PUBLISH = Template("""\
                     ret.flags.writeable = False  # outputs are immutable
                 else:
                     ret = checked(rt, "out", ret, key, tick)  # containers, NaN, chunk edges
-            if ret is not dropped:
+            if not $checks or ret is not dropped:
                 if $order and okeys and out_key < okeys[-1]:
                     raise AssertionError(f"stream {out.name}: tags must not decrease")
                 out_rec = len(okeys)
@@ -66,7 +67,12 @@ _BIND = """\
     index = rt.index
 """
 
-_PUBLISHER_CONSTS = {"zero_lat": "zero_lat", "checks": "checks", "order": "True"}
+_PUBLISHER_FIELDS = {
+    "unset": "out_key is None",
+    "zero_lat": "zero_lat",
+    "checks": "checks",
+    "order": "True",
+}
 
 _PUBLISHER = (
     "def make(rt, runner):\n"
@@ -74,7 +80,7 @@ _PUBLISHER = (
     + "    zero_lat, checks = rt.zero_latency, rt.checks\n"
     + "    def publish_out(tick, key, t_ns, sels, ret, evs, detail=None, late=None,"
     + " out_key=None):\n"
-    + "".join("    " + line + "\n" for line in _PUBLISH.substitute(_PUBLISHER_CONSTS).splitlines())
+    + "".join("    " + line + "\n" for line in _PUBLISH.substitute(_PUBLISHER_FIELDS).splitlines())
     + "    return publish_out\n"
 )
 
@@ -118,24 +124,28 @@ def make(rt, runner, inputs, LazyMeta):
         if events:
             evs = events[:]
             events.clear()
-        detail = late = out_key = None
+        detail = late = None
 {publish}
     return step
 """
 )
 
-# Input i at tag ``key``: the newest message with tag <= key (Latest). Usually that is
-# the last one, or the one before it when the producer already ran at this tag.
+# Input i at tag ``key``: the newest message with tag <= key (Latest), or none. Usually
+# that is the last one, or the one before it when the producer already ran at this tag.
 _SELECT = """\
-        n{i} = len(k{i})
-        if n{i} and k{i}[-1] > key:
-            n{i} = n{i} - 1 if n{i} > 1 and k{i}[-2] <= key else bisect_right(k{i}, key)
-        if n{i}:
-            n{i} -= 1
+        n{i} = len(k{i}) - 1
+        if n{i} >= 0 and k{i}[n{i}] <= key:
             v{i} = vs{i}[n{i}]
         else:
-            n{i} = None
-            v{i} = d{i}
+            if n{i} > 0 and k{i}[n{i} - 1] <= key:
+                n{i} -= 1
+            else:
+                n{i} = bisect_right(k{i}, key) - 1
+            if n{i} >= 0:
+                v{i} = vs{i}[n{i}]
+            else:
+                n{i} = None
+                v{i} = d{i}
 """
 
 _FACTORIES: dict[tuple[int, bool, bool, bool], Callable[..., Callable[[int, int], None]]] = {}
@@ -150,8 +160,9 @@ def _factory(
         bind = "".join(f"    k{i}, vs{i}, d{i} = inputs[{i}]\n" for i in range(nports))
         select = "".join(_SELECT.format(i=i) for i in range(nports))
         tup = lambda name: "".join(f"{name}{i}, " for i in range(nports))  # noqa: E731
-        consts = {"zero_lat": repr(zero_lat), "checks": repr(checks), "order": "False"}
-        publish = _PUBLISH.substitute(consts)
+        publish = _PUBLISH.substitute(
+            unset="True", zero_lat=repr(zero_lat), checks=repr(checks), order="False"
+        )
         src = _TEMPLATE.format(
             actuator=repr(actuator),
             bind=bind,
