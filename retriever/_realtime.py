@@ -15,7 +15,7 @@ import os
 from collections.abc import Callable
 
 from ._clocks import Rate
-from ._records import key_tag, tag_key
+from ._records import MICRO_BITS
 from ._safety import GapWatchdog, SafetySupervisor
 from ._time import Clock
 
@@ -87,6 +87,7 @@ class RealtimeLoop:
         self.name, self.rate, self.clock = name, rate, clock
         self.until_ns, self.spin_ns = until_ns, spin_ns
         self.watchdog = GapWatchdog(supervisor, name, round(rate.period * 1e9), max_missed)
+        self.wall_start = 0
 
     def run(
         self,
@@ -94,21 +95,27 @@ class RealtimeLoop:
         step: Callable[[int, int], None],
         stop: Callable[[], bool],
     ) -> None:
-        """Call ``step(key, t_ns)`` at every tick until ``until`` or ``stop()``."""
+        """Call ``step(key, t_ns)`` at every tick until ``until`` or ``stop()``.
+
+        Between the wake-up and the step only the clocks are read and the watchdog
+        checked (its method is called only when a tick is late or was): that path is
+        the step's start lateness. :attr:`wall_start` is the tick's wall clock, read
+        first thing after the wake-up (the step's record takes it)."""
         clock, rate, watchdog = self.clock, self.rate, self.watchdog
-        sleep = clock.sleep_until_ns
-        spin = self.spin_ns
+        sleep, now_ns, wall_ns = clock.sleep_until_ns, clock.now_ns, clock.wall_ns
+        spin, until_ns, period_ns = self.spin_ns, self.until_ns, watchdog.period_ns
         k = 0
         while not stop():
             t = rate.tick_ns(k)
-            if t >= self.until_ns:
+            if t >= until_ns:
                 return
             if spin:
                 sleep(origin_ns + t, spin)  # type: ignore[call-arg]
             else:
                 sleep(origin_ns + t)
-            now = clock.now_ns() - origin_ns
-            key = tag_key(t, 0)
-            watchdog.tick(now - t, key_tag(key), clock.wall_ns())
-            step(key, t)
+            self.wall_start = w0 = wall_ns()
+            late_ns = now_ns() - origin_ns - t
+            if late_ns > period_ns or watchdog.missed:
+                watchdog.tick(late_ns, (t, 0), w0)
+            step(t << MICRO_BITS, t)  # the tick's tag key: (t, 0)
             k += 1

@@ -364,7 +364,7 @@ class ProcessFlow:
         producers = live.producers[rt.index]
 
         def step(key: int, t: int) -> None:
-            w0 = clock.wall_ns()
+            w0 = loop.wall_start  # read at the wake-up
             stop = shared.stop_key()
             if stop != NEVER and not sup.latched:  # latched elsewhere: stop here, now
                 sup.mirror(Fault("remote", "supervisor", key_tag(stop), "latched elsewhere"), stop)
