@@ -48,9 +48,9 @@ def flow_seed(seed: int, name: str, purpose: str = "rng") -> np.random.SeedSeque
 
 class StepState:
     """What the runtime provides to a flow's step: the tick's logical time (ns; ``now``
-    is it in seconds) and index, the flow's generator, the events emitted so far (None outside a step), the
-    source of ``inp.meta`` and the fault reporter. Backends and replay write these
-    fields; flows read them through their properties."""
+    is it in seconds) and index, the flow's generator, the events emitted so far (None
+    outside a step), the source of ``inp.meta`` and the fault reporter. Backends and
+    replay write these fields; flows read them through their properties."""
 
     __slots__ = (
         "events",

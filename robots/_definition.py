@@ -426,7 +426,9 @@ def _number(v: Any) -> TypeGuard[float]:
 
 
 def validate(data: Mapping[str, Any], *, base: Path | None = None) -> list[Diagnostic]:
-    """Every problem in a parsed definition (pure: no hardware, no SDK)."""
+    """Every problem in a parsed definition (pure: no hardware, no SDK), section by
+    section in the file's order: the top-level tables, [robot], [bringup],
+    [resources], then each group."""
     c = _Checker()
     for key in data:
         if key not in _TOP_KEYS:
@@ -434,171 +436,230 @@ def validate(data: Mapping[str, Any], *, base: Path | None = None) -> list[Diagn
                 key,
                 f"unknown table [{key}]{_suggest(key, _TOP_KEYS)}; allowed: {', '.join(_TOP_KEYS)}",
             )
-    robot = data.get("robot")
-    rate: float | None = None
-    if robot is None:
-        c.add("robot", "missing; add a [robot] table with name and rate_hz")
-    elif c.table("robot", robot):
-        c.keys("robot", robot, _ROBOT_KEYS)
-        r = robot.get("rate_hz")
-        if _number(r):
-            if r <= 0:
-                c.add("robot.rate_hz", f"expected a rate > 0 Hz, found {r}")
-            else:
-                rate = float(r)
-        sim = robot.get("sim_model")
-        if isinstance(sim, str) and sim:
-            sim_path = _sim_model_path(sim, base)
-            if not sim_path.exists():
-                c.add(
-                    "robot.sim_model",
-                    f"file {sim!r} not found (looked next to the definition "
-                    "and in retriever.sim's models folder)",
-                )
-            elif (problem := _mjcf_problem(sim_path)) is not None:
-                c.add(
-                    "robot.sim_model",
-                    f"expected an MJCF model (an XML file with a <mujoco> root element), "
-                    f"but {sim_path} {problem}; name the robot's MuJoCo model file",
-                )
-    bringup = data.get("bringup", {})
-    if c.table("bringup", bringup):
-        c.keys("bringup", bringup, _BRINGUP_KEYS)
-        for k in _BRINGUP_KEYS:
-            v = bringup.get(k)
-            if _number(v) and v <= 0:
-                c.add(f"bringup.{k}", f"expected a value > 0, found {v}")
-        move, tol = bringup.get("move", 0.1), bringup.get("tolerance", 0.03)
-        if _number(move) and _number(tol) and 0 < move <= tol:
-            c.add(
-                "bringup.tolerance",
-                f"{tol} rad is not below move {move} rad: a joint that does not move at all "
-                "would pass; use a tolerance smaller than the move",
-            )
-
+    rate = _check_robot(c, data.get("robot"), base)
+    _check_bringup(c, data.get("bringup", {}))
     res_data = data.get("resources", {})
-    resources_ok: dict[str, str] = {}
-    if c.table("resources", res_data):
-        claims: dict[tuple[str, Any], str] = {}
-        for rid, r in res_data.items():
-            where = f"resources.{rid}"
-            if not c.table(where, r):
-                continue
-            kind = r.get("kind")
-            if kind not in RESOURCE_KINDS:
-                c.add(
-                    f"{where}.kind",
-                    f"expected one of {', '.join(map(repr, RESOURCE_KINDS))}, "
-                    f"found {kind!r}{_suggest(str(kind), list(RESOURCE_KINDS))}",
-                )
-                continue
-            c.keys(where, r, {"kind": Option(str), **RESOURCE_KINDS[kind]})
-            _check_resource_numbers(c, where, r)
-            resources_ok[rid] = kind
-            ident = (kind, r.get("path") or (r.get("channel"), r.get("host"), r.get("port")))
-            if ident in claims:
-                c.add(
-                    where,
-                    f"the same device as resources.{claims[ident]} ({ident[1]!r}); a "
-                    "hardware resource is declared once and referenced by id",
-                )
-            claims.setdefault(ident, rid)
-
+    resources_ok = _check_resources(c, res_data)
     groups = data.get("groups")
     if groups is None:
         c.add("groups", "missing; add at least one [groups.<name>] table")
         return c.out
     if not c.table("groups", groups):
         return c.out
-    claimed: dict[str, str] = {}
-    joint_names: dict[str, str] = {}
+    claimed: dict[str, str] = {}  # resource id -> the group that uses it
+    joint_names: dict[str, str] = {}  # joint name -> its group
     drivers = available_drivers()
     for gname, g in groups.items():
         gw = f"groups.{gname}"
         if not c.table(gw, g):
             continue
-        dname = g.get("driver")
-        cls: type[Driver] | None = None
-        group_specs = dict(_GROUP_KEYS)
-        joint_specs = dict(_JOINT_KEYS)
-        if "driver" not in g:
-            group_specs["driver"] = Option(str, "")  # reported here, not by keys()
-            c.add(
-                f"{gw}.driver",
-                f"missing; expected the name of a registered driver "
-                f"({', '.join(drivers)}){_guess_driver(g, drivers)}",
-            )
-        elif isinstance(dname, str):
-            if dname in drivers:
-                cls = driver_class(dname)
-            else:
-                c.add(
-                    f"{gw}.driver",
-                    f"unknown driver {dname!r}{_suggest(dname, drivers)}; "
-                    f"registered: {', '.join(drivers)}",
-                )
-        if cls is not None:
-            group_specs |= cls.group_options
-            joint_specs |= cls.joint_options
-            group_specs["safe_action"] = Option(str, "hold", "", tuple(cls.safe_actions))
-        # Without a known driver its options cannot be told from typos: the one error
-        # is the driver, not a line for each of its options.
-        c.keys(gw, g, group_specs, unknown=cls is not None)
-        mf = g.get("min_firmware")
-        if _number(mf) and mf < 0:
-            c.add(f"{gw}.min_firmware", f"expected a version >= 0, found {mf}")
+        cls = _check_group_keys(c, gw, g, drivers)
         rid = g.get("resource")
         if isinstance(rid, str):
-            if rid not in resources_ok and rid not in res_data:
-                c.add(
-                    f"{gw}.resource",
-                    f"no resource {rid!r}{_suggest(rid, list(res_data))}; "
-                    f"declare it under [resources.{rid}]",
-                )
-            elif rid in claimed:
-                c.add(
-                    f"{gw}.resource",
-                    f"resource {rid!r} is already claimed by group "
-                    f"{claimed[rid]}; two drivers cannot share one device — give each its own "
-                    "resource",
-                )
-            elif cls is not None and resources_ok.get(rid) not in (None, cls.resource_kind):
-                c.add(
-                    f"{gw}.resource",
-                    f"driver {dname!r} needs a {cls.resource_kind!r} "
-                    f"resource, {rid!r} is {resources_ok[rid]!r}",
-                )
-            claimed.setdefault(rid, gname)
-        joints = g.get("joints")
-        if not isinstance(joints, list) or not joints:
-            if "joints" in g:
-                c.add(f"{gw}.joints", "expected [[groups.<name>.joints]] tables")
-            continue
-        ok_joints: list[dict[str, Any]] = []
-        for i, j in enumerate(joints):
-            jw = f"{gw}.joints[{i}]"
-            if not c.table(jw, j):
-                continue
-            if isinstance(j.get("name"), str):
-                jw = f"{gw}.joints.{j['name']}"
-                if j["name"] in joint_names:
-                    c.add(
-                        f"{jw}.name",
-                        f"joint {j['name']!r} is already defined in group "
-                        f"{joint_names[j['name']]}; joint names are unique in a robot",
-                    )
-                joint_names.setdefault(j["name"], gname)
-            n0 = len(c.out)
-            c.keys(jw, j, joint_specs, unknown=cls is not None)
-            _check_limits(c, jw, j)
-            if len(c.out) == n0:
-                ok_joints.append(j)
+            driver = (g.get("driver"), cls)
+            _check_group_resource(c, gw, gname, rid, driver, res_data, resources_ok, claimed)
+        ok_joints = _check_joints(c, gw, gname, g, cls, joint_names)
         if cls is not None and ok_joints:  # check what can be checked
             resource = res_data.get(rid) if isinstance(rid, str) else None
             if not (isinstance(resource, dict) and resources_ok.get(str(rid))):
                 resource = None
             _family_checks(c, gw, cls, g, ok_joints, rate, resource)
     return c.out
+
+
+def _check_robot(c: _Checker, robot: Any, base: Path | None) -> float | None:
+    """The [robot] table; returns its rate when that is valid."""
+    rate: float | None = None
+    if robot is None:
+        c.add("robot", "missing; add a [robot] table with name and rate_hz")
+        return rate
+    if not c.table("robot", robot):
+        return rate
+    c.keys("robot", robot, _ROBOT_KEYS)
+    r = robot.get("rate_hz")
+    if _number(r):
+        if r <= 0:
+            c.add("robot.rate_hz", f"expected a rate > 0 Hz, found {r}")
+        else:
+            rate = float(r)
+    sim = robot.get("sim_model")
+    if isinstance(sim, str) and sim:
+        sim_path = _sim_model_path(sim, base)
+        if not sim_path.exists():
+            c.add(
+                "robot.sim_model",
+                f"file {sim!r} not found (looked next to the definition "
+                "and in retriever.sim's models folder)",
+            )
+        elif (problem := _mjcf_problem(sim_path)) is not None:
+            c.add(
+                "robot.sim_model",
+                f"expected an MJCF model (an XML file with a <mujoco> root element), "
+                f"but {sim_path} {problem}; name the robot's MuJoCo model file",
+            )
+    return rate
+
+
+def _check_bringup(c: _Checker, bringup: Any) -> None:
+    """The [bringup] table: known keys, positive values, a tolerance below the move."""
+    if not c.table("bringup", bringup):
+        return
+    c.keys("bringup", bringup, _BRINGUP_KEYS)
+    for k in _BRINGUP_KEYS:
+        v = bringup.get(k)
+        if _number(v) and v <= 0:
+            c.add(f"bringup.{k}", f"expected a value > 0, found {v}")
+    move, tol = bringup.get("move", 0.1), bringup.get("tolerance", 0.03)
+    if _number(move) and _number(tol) and 0 < move <= tol:
+        c.add(
+            "bringup.tolerance",
+            f"{tol} rad is not below move {move} rad: a joint that does not move at all "
+            "would pass; use a tolerance smaller than the move",
+        )
+
+
+def _check_resources(c: _Checker, res_data: Any) -> dict[str, str]:
+    """The [resources.*] tables; returns {id: kind} of those with a known kind (each
+    device declared once)."""
+    resources_ok: dict[str, str] = {}
+    if not c.table("resources", res_data):
+        return resources_ok
+    claims: dict[tuple[str, Any], str] = {}
+    for rid, r in res_data.items():
+        where = f"resources.{rid}"
+        if not c.table(where, r):
+            continue
+        kind = r.get("kind")
+        if kind not in RESOURCE_KINDS:
+            c.add(
+                f"{where}.kind",
+                f"expected one of {', '.join(map(repr, RESOURCE_KINDS))}, "
+                f"found {kind!r}{_suggest(str(kind), list(RESOURCE_KINDS))}",
+            )
+            continue
+        c.keys(where, r, {"kind": Option(str), **RESOURCE_KINDS[kind]})
+        _check_resource_numbers(c, where, r)
+        resources_ok[rid] = kind
+        ident = (kind, r.get("path") or (r.get("channel"), r.get("host"), r.get("port")))
+        if ident in claims:
+            c.add(
+                where,
+                f"the same device as resources.{claims[ident]} ({ident[1]!r}); a "
+                "hardware resource is declared once and referenced by id",
+            )
+        claims.setdefault(ident, rid)
+    return resources_ok
+
+
+def _check_group_keys(
+    c: _Checker, gw: str, g: Mapping[str, Any], drivers: Sequence[str]
+) -> type[Driver] | None:
+    """A group's driver and its keys (the driver's own options included); returns the
+    driver class when it is known."""
+    dname = g.get("driver")
+    cls: type[Driver] | None = None
+    group_specs = dict(_GROUP_KEYS)
+    if "driver" not in g:
+        group_specs["driver"] = Option(str, "")  # reported here, not by keys()
+        c.add(
+            f"{gw}.driver",
+            f"missing; expected the name of a registered driver "
+            f"({', '.join(drivers)}){_guess_driver(g, drivers)}",
+        )
+    elif isinstance(dname, str):
+        if dname in drivers:
+            cls = driver_class(dname)
+        else:
+            c.add(
+                f"{gw}.driver",
+                f"unknown driver {dname!r}{_suggest(dname, drivers)}; "
+                f"registered: {', '.join(drivers)}",
+            )
+    if cls is not None:
+        group_specs |= cls.group_options
+        group_specs["safe_action"] = Option(str, "hold", "", tuple(cls.safe_actions))
+    # Without a known driver its options cannot be told from typos: the one error
+    # is the driver, not a line for each of its options.
+    c.keys(gw, g, group_specs, unknown=cls is not None)
+    mf = g.get("min_firmware")
+    if _number(mf) and mf < 0:
+        c.add(f"{gw}.min_firmware", f"expected a version >= 0, found {mf}")
+    return cls
+
+
+def _check_group_resource(
+    c: _Checker,
+    gw: str,
+    gname: str,
+    rid: str,
+    driver: tuple[Any, type[Driver] | None],
+    res_data: Mapping[str, Any],
+    resources_ok: Mapping[str, str],
+    claimed: dict[str, str],
+) -> None:
+    """The resource a group names: declared, not claimed by another group, of the
+    kind its driver (name, class if known) needs."""
+    dname, cls = driver
+    if rid not in resources_ok and rid not in res_data:
+        c.add(
+            f"{gw}.resource",
+            f"no resource {rid!r}{_suggest(rid, list(res_data))}; "
+            f"declare it under [resources.{rid}]",
+        )
+    elif rid in claimed:
+        c.add(
+            f"{gw}.resource",
+            f"resource {rid!r} is already claimed by group "
+            f"{claimed[rid]}; two drivers cannot share one device — give each its own "
+            "resource",
+        )
+    elif cls is not None and resources_ok.get(rid) not in (None, cls.resource_kind):
+        c.add(
+            f"{gw}.resource",
+            f"driver {dname!r} needs a {cls.resource_kind!r} "
+            f"resource, {rid!r} is {resources_ok[rid]!r}",
+        )
+    claimed.setdefault(rid, gname)
+
+
+def _check_joints(
+    c: _Checker,
+    gw: str,
+    gname: str,
+    g: Mapping[str, Any],
+    cls: type[Driver] | None,
+    joint_names: dict[str, str],
+) -> list[dict[str, Any]]:
+    """A group's [[joints]]: tables with unique names, known keys and sane limits;
+    returns the joints without a problem (what the driver's own checks can use)."""
+    joints = g.get("joints")
+    if not isinstance(joints, list) or not joints:
+        if "joints" in g:
+            c.add(f"{gw}.joints", "expected [[groups.<name>.joints]] tables")
+        return []
+    joint_specs = dict(_JOINT_KEYS)
+    if cls is not None:
+        joint_specs |= cls.joint_options
+    ok_joints: list[dict[str, Any]] = []
+    for i, j in enumerate(joints):
+        jw = f"{gw}.joints[{i}]"
+        if not c.table(jw, j):
+            continue
+        if isinstance(j.get("name"), str):
+            jw = f"{gw}.joints.{j['name']}"
+            if j["name"] in joint_names:
+                c.add(
+                    f"{jw}.name",
+                    f"joint {j['name']!r} is already defined in group "
+                    f"{joint_names[j['name']]}; joint names are unique in a robot",
+                )
+            joint_names.setdefault(j["name"], gname)
+        n0 = len(c.out)
+        c.keys(jw, j, joint_specs, unknown=cls is not None)
+        _check_limits(c, jw, j)
+        if len(c.out) == n0:
+            ok_joints.append(j)
+    return ok_joints
 
 
 def _guess_driver(g: Mapping[str, Any], drivers: Sequence[str]) -> str:
