@@ -150,7 +150,8 @@ class SimRunner:
         ticks in [S, S + H) as offsets from S, S) where S is the first multiple of H at
         or after every clock's phase (from S on, every window of length H is the same;
         before it, clocks with phases start one by one) — or None when the calendar
-        would be large (then the heap runs every tick)."""
+        would be large (then the heap runs every tick). A tick is (offset, the step
+        functions of the flows due then, in flow order)."""
         if not self.groups:
             return None
         hyper = Fraction(0)
@@ -170,18 +171,19 @@ class SimRunner:
             count += (start + h) * g[3] // g[2] + 2
             if count > self.CALENDAR_MAX:
                 return None
-        windows: list[dict[int, list[FlowRT]]] = [{}, {}]
+        windows: list[dict[int, list[Any]]] = [{}, {}]  # offset -> step functions due
         for g in self.groups:
             _, phase, ns_den, num, rts = g
+            steps = [rt.fast for rt in rts]
             k = 0
             while True:
                 t = phase + k * ns_den // num
                 if t >= start + h:
                     break
                 if t >= start:
-                    windows[1].setdefault(t - start, []).extend(rts)
+                    windows[1].setdefault(t - start, []).extend(steps)
                 else:
-                    windows[0].setdefault(t, []).extend(rts)
+                    windows[0].setdefault(t, []).extend(steps)
                 k += 1
         w0 = [(t, tuple(windows[0][t])) for t in sorted(windows[0])]
         w1 = [(t, tuple(windows[1][t])) for t in sorted(windows[1])]
@@ -192,9 +194,6 @@ class SimRunner:
 
     def _run_calendar(self, h: int, w0: list[Any], w1: list[Any], start: int) -> None:
         heap, until = self._heap, self.until_ns
-        # (offset, the step functions due then): one attribute read less per step
-        w0 = [(off, tuple(rt.fast for rt in rts)) for off, rts in w0]
-        w1 = [(off, tuple(rt.fast for rt in rts)) for off, rts in w1]
         base, entries = 0, w0
         refreeze = self.REFREEZE
         mb = MICRO_BITS
