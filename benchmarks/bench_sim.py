@@ -8,7 +8,10 @@ the simplest correct-looking dispatcher one would write: a heap of (time, flow),
 newest value of each input, one tuple step record per step. Targets: sim >= 0.5x
 baseline steps/s with full step records in memory, and >= 0.25x while writing an MCAP
 log (``log="run.mcap"`` in a temporary directory; the timing includes closing the log,
-and the log writer's thread shares the CPU with the run).
+and the log writer's thread shares the CPU with the run). The targets are on wall
+time; the ``cpu`` ratios beside them (process CPU time: every thread of this process,
+the log writer's included) are what to read on a shared, loaded machine, where wall
+time also counts the time other processes held the CPU.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ def build() -> Pipeline:
     return pipe
 
 
-def baseline(seconds: float) -> tuple[int, float]:
+def baseline(seconds: float) -> tuple[int, float, float]:
     """Plain heap dispatcher with a tuple step record."""
     until = round(seconds * 1e9)
     latest: list[int | None] = [None] * 6
@@ -56,7 +59,7 @@ def baseline(seconds: float) -> tuple[int, float]:
     def step(a: int | None, b: int | None) -> int:
         return ((a or 0) + (b or 0) + 1) % 1_000_003
 
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     while heap:
         t, i = heapq.heappop(heap)
         if t >= until:
@@ -68,24 +71,24 @@ def baseline(seconds: float) -> tuple[int, float]:
         latest[i] = out
         ticks[i] = k + 1
         heapq.heappush(heap, ((k + 1) * 1_000_000_000 // RATES[i], i))
-    return len(records), time.perf_counter() - t0
+    return len(records), time.perf_counter() - t0, time.process_time() - c0
 
 
-def sim(seconds: float) -> tuple[int, float]:
+def sim(seconds: float) -> tuple[int, float, float]:
     pipe = build()
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     res = pipe.run(until=seconds)
-    dt = time.perf_counter() - t0
-    return len(list(res.steps())), dt
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    return len(list(res.steps())), dt, dc
 
 
-def sim_log(seconds: float) -> tuple[int, float]:
+def sim_log(seconds: float) -> tuple[int, float, float]:
     pipe = build()
     with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         res = pipe.run(until=seconds, log=os.path.join(d, "run.mcap"))
-        dt = time.perf_counter() - t0
-    return len(list(res.steps())), dt
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    return len(list(res.steps())), dt, dc
 
 
 RUNS = (("baseline", baseline), ("sim", sim), ("sim+mcap", sim_log))
@@ -98,21 +101,27 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     best = dict.fromkeys((name for name, _ in RUNS), 0.0)
+    best_cpu = dict.fromkeys((name for name, _ in RUNS), 0.0)
     steps: dict[str, int] = {}
     for _ in range(args.repeat):
         for name, fn in RUNS:
             gc.collect()
-            n, dt = fn(args.seconds)
+            n, dt, dc = fn(args.seconds)
             steps[name] = n
             best[name] = max(best[name], n / dt)
+            best_cpu[name] = max(best_cpu[name], n / max(dc, 1e-9))
     print(f"graph: 6 flows at {RATES} Hz, 2 Latest inputs each, {args.seconds:g} s sim time")
     print(f"{'':10} {'steps':>8} {'steps/s':>12} {'us/step':>8}")
     for name, _ in RUNS:
         print(f"{name:10} {steps[name]:>8} {best[name]:>12,.0f} {1e6 / best[name]:>8.2f}")
     for name, target in TARGETS.items():
         ratio = best[name] / best["baseline"]
+        cpu = best_cpu[name] / best_cpu["baseline"]
         verdict = "PASS" if ratio >= target else "FAIL"
-        print(f"{name} / baseline = {ratio:.2f}x  (target >= {target}x)  {verdict}")
+        print(
+            f"{name} / baseline = {ratio:.2f}x  (target >= {target}x)  {verdict}  "
+            f"(cpu time: {cpu:.2f}x)"
+        )
 
 
 if __name__ == "__main__":
