@@ -155,7 +155,8 @@ class SimRunner:
         ticks in [S, S + H) as offsets from S, S) where S is the first multiple of H at
         or after every clock's phase (from S on, every window of length H is the same;
         before it, clocks with phases start one by one) — or None when the calendar
-        would be large (then the heap runs every tick)."""
+        would be large (then the heap runs every tick). A tick is (offset, the step
+        functions of the flows due then, in flow order)."""
         if not self.groups:
             return None
         hyper = Fraction(0)
@@ -175,18 +176,19 @@ class SimRunner:
             count += (start + h) * g[3] // g[2] + 2
             if count > self.CALENDAR_MAX:
                 return None
-        windows: list[dict[int, list[FlowRT]]] = [{}, {}]
+        windows: list[dict[int, list[Any]]] = [{}, {}]  # offset -> step functions due
         for g in self.groups:
             _, phase, ns_den, num, rts = g
+            steps = [rt.fast for rt in rts]
             k = 0
             while True:
                 t = phase + k * ns_den // num
                 if t >= start + h:
                     break
                 if t >= start:
-                    windows[1].setdefault(t - start, []).extend(rts)
+                    windows[1].setdefault(t - start, []).extend(steps)
                 else:
-                    windows[0].setdefault(t, []).extend(rts)
+                    windows[0].setdefault(t, []).extend(steps)
                 k += 1
         w0 = [(t, tuple(windows[0][t])) for t in sorted(windows[0])]
         w1 = [(t, tuple(windows[1][t])) for t in sorted(windows[1])]
@@ -199,17 +201,18 @@ class SimRunner:
         heap, until = self._heap, self.until_ns
         base, entries = 0, w0
         refreeze = self.REFREEZE
+        mb = MICRO_BITS
         while True:
-            for off, rts in entries:
+            for off, steps in entries:
                 t = base + off
                 if t >= until:
                     self._events_before(until << MICRO_BITS)
                     return
-                key = t << MICRO_BITS
+                key = t << mb
                 if heap and heap[0][0] <= key:  # events first, the same tag included
                     self._events_before(key + 1)
-                for rt in rts:
-                    rt.fast(key, t)
+                for step in steps:
+                    step(key, t)
             base = start if entries is w0 else base + h
             entries = w1
             if len(self.raw) >= self.engine.compact_at:  # run(keep="none"/"last:N")
