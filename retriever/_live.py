@@ -630,12 +630,13 @@ class _RealtimeThread(threading.Thread):
         )
 
     def run(self) -> None:
-        live, rt = self.live, self.rt
+        live, rt, loop = self.live, self.rt, self.loop
         eng = live.engine
 
         def step(key: int, t: int) -> None:
             late = live._unfinished(rt, key)  # never waits: not final yet = late
-            live.wall0[(rt.index, rt.ticks)] = live.clock.wall_ns()  # the tick prepare() takes
+            # the wake-up's wall clock (the loop read it) for the tick prepare() takes
+            live.wall0[(rt.index, rt.ticks)] = loop.wall_start
             done = eng.run_step(rt, key, t, late)
             if done is not None:
                 eng.finish(*done)
