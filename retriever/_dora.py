@@ -418,6 +418,7 @@ def merge_parts(
 
     info: dict[str, Any] = {}
     seen_faults: set[tuple[Any, ...]] = set()
+    seen_msgs: set[tuple[str, int]] = set()
     opts = dict(options or {})
     with LogWriter(out_path, ir_json=ir.to_json(), metadata=metadata, **opts) as w:
         for part in parts:
@@ -430,6 +431,9 @@ def merge_parts(
             try:
                 n_msgs = n_steps = 0
                 for m in r.messages():
+                    if (m.stream, m.seq) in seen_msgs:
+                        continue  # a dead node's message, also logged by a consumer
+                    seen_msgs.add((m.stream, m.seq))
                     w.message(m, m.wall_ns, full=m.logged)
                     n_msgs += 1
                 for s in r.steps():

@@ -37,7 +37,7 @@ from ._codec import decode, encode
 from ._engine import Engine, FlowRT, builtin_event
 from ._ir import GraphIR
 from ._logprogram import pipeline_from_log
-from ._osclock import monotonic_ns, wall_ns
+from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
 from ._pipeline import BUILTIN_EVENTS
 from ._records import MICRO_BITS, Fault, tag_key
 
@@ -46,6 +46,7 @@ __all__ = ["NodeRun", "main"]
 INF = 1 << 62
 DEFAULT_MAX_WAIT_NS = 50_000_000
 _POLL_S = 0.005
+RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 300_000_000  # from the last node up to t = 0
 START_TIMEOUT_NS = 60_000_000_000
 
@@ -145,6 +146,7 @@ class NodeRun:
         self.announced = -2
         self.cur_key = INF
         self.stop_reason: str | None = None
+        self.closed = False
         self.late_steps = 0
         # The schedule: (key, prio, order, payload) as in the sim (events before Rate ticks).
         self.heap: list[tuple[int, int, int, Any]] = []
@@ -315,8 +317,11 @@ class NodeRun:
                 p = iid[2:]
                 if self.wm[p] < INF:
                     self.dead.add(p)
-        elif kind == "STOP" and self.stop_reason is None:
-            self.stop_reason = "dora stop"
+        elif kind == "STOP":
+            if ev.get("id") == "ALL_INPUTS_CLOSED":  # upstream ended or died: run on
+                self._closed()
+            elif self.stop_reason is None:
+                self.stop_reason = "dora stop"
 
     def _message(self, iid: str, value: Any, md: dict[str, Any]) -> None:
         stream = self.inputs[iid]
@@ -332,15 +337,31 @@ class NodeRun:
             self._apply_wm(p)
 
     def _poll(self, timeout_s: float) -> None:
-        ev = self.node.next(timeout=timeout_s) if timeout_s > 0 else None
-        batch = [ev] if ev is not None else []
-        batch.extend(self.node.drain() or [])
+        """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
+        batch: list[Any] = []
+        if self.closed:  # every sender is gone: nothing more will arrive
+            if timeout_s > 0:
+                sleep_until_ns(monotonic_ns() + round(timeout_s * 1e9))
+        else:
+            try:
+                ev = self.node.next(timeout=timeout_s) if timeout_s > 0 else None
+                if ev is not None:
+                    batch.append(ev)
+                batch.extend(self.node.drain() or [])
+            except RuntimeError:  # dora: "Channel is closed" once all inputs closed
+                self._closed()
         for e in batch:
             if e is not None:
                 self._handle(e)
         if self.stop_reason is not None:
             raise _Stop
         self._announce()
+
+    def _closed(self) -> None:
+        self.closed = True
+        for p, w in self.wm.items():
+            if w < INF:
+                self.dead.add(p)
 
     def _poll_until(self, deadline_ns: int) -> None:
         left = deadline_ns - monotonic_ns()
@@ -383,6 +404,7 @@ class NodeRun:
             status["traceback"] = traceback.format_exc()
             return status
         self.cur_key = INF
+        self._log_dead_inputs()
         self._send_outputs()
         self._send_wm(INF)
         status["late_steps"] = self.late_steps
@@ -411,6 +433,19 @@ class NodeRun:
                 return int(ev["value"].to_pylist()[0])
             self._handle(ev)
         raise RuntimeError(f"node {self.name}: no start time from node {names[0]} in 60 s")
+
+    def _log_dead_inputs(self) -> None:
+        """Log what this node received from nodes that died in its last
+        ``RESCUE_NS``: a dead node's part loses its unflushed tail (up to its flush
+        interval), so replay finds those messages here (the merge keeps one copy)."""
+        for iid, stream in sorted(self.inputs.items()):
+            p = next((n for n, outs in self.outputs_of.items() if iid in outs), None)
+            if p is None or (p not in self.dead and p not in self.lost) or not len(stream):
+                continue
+            last_t = stream.keys[-1] >> MICRO_BITS
+            for i in range(len(stream)):
+                if (stream.keys[i] >> MICRO_BITS) >= last_t - RESCUE_NS:
+                    self.writer.message(stream.message(i), wall_ns())
 
     def _loop(self) -> None:
         until_key = self.until_ns << MICRO_BITS

@@ -18,6 +18,7 @@ from retriever._program import load_module
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 canonical = load_module(os.path.join(ROOT, "deploy/agents/canonical.py"))
+flows = load_module(os.path.join(HERE, "dora_flows.py"))
 
 
 def _trace(res: Any) -> list[Any]:
@@ -57,7 +58,61 @@ def _run_dora(pipe: Any, log: str, deploy: str, **kw: Any) -> Any:
     return pipe.run(backend="dora", log=log, max_wait=1.0, **kw)
 
 
-SCENARIOS = {"canonical": canonical_run}
+def _marks(path: str) -> list[dict[str, Any]]:
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _safety(out: str, until: float, **kw: Any) -> dict[str, Any]:
+    marker = os.path.join(out, "arm.marks")
+    log = os.path.join(out, "safety.mcap")
+    res = flows.build(marker, **kw).run(backend="dora", until=until, log=log, max_wait=1.0)
+    # The sim reference runs in this process: without the crash.
+    ref = {k: v for k, v in kw.items() if k != "die_at"}
+    sim = flows.build(os.path.join(out, "sim.marks"), **ref).run(until=until)
+    arm = list(res.steps("arm"))
+    from retriever.log import open as open_log
+
+    with open_log(log) as r:
+        logged_faults = [f.to_dict() for f in r.faults()]
+        logged_steps = r.step_count()
+    return {
+        "faults": [f.to_dict() for f in res.faults],
+        "logged_faults": logged_faults,
+        "logged_steps": logged_steps,
+        "sim_faults": [f.to_dict() for f in sim.faults],
+        "marks": _marks(marker),
+        "arm_skips": [[r.tag[0], r.skipped] for r in arm if r.skipped],
+        "arm_steps": len(arm),
+        "arm_late": sum(1 for r in arm if r.late),
+        "counter_steps": len(list(res.steps("counter"))),
+        "nodes": res.stats["nodes"],
+        "same": _trace(res) == _trace(sim),
+        "diff": _first_diff(_trace(res), _trace(sim)),
+        "divergences": len(replay(log, flows.build(marker, **kw)).divergences),
+    }
+
+
+def fault_run(out: str) -> dict[str, Any]:
+    return _safety(out, 2.0, fault_at=1.0)
+
+
+def death_run(out: str) -> dict[str, Any]:
+    return _safety(out, 2.5, die_at=1.0)
+
+
+def realtime_run(out: str) -> dict[str, Any]:
+    return _safety(out, 2.0, realtime=True, arm_hz=200, staleness=None)
+
+
+SCENARIOS = {
+    "canonical": canonical_run,
+    "fault": fault_run,
+    "death": death_run,
+    "realtime": realtime_run,
+}
 
 if __name__ == "__main__":
     name, outdir, *rest = sys.argv[1:]

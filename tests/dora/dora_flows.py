@@ -1,0 +1,86 @@
+"""Small flows for the dora tests: a counting sensor that can fault or die at a
+given time, and an arm (an actuator with a driver) whose safe action leaves a mark
+in a file the test reads — the node processes are not the test's own."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import numpy as np
+
+from retriever import Flow, Latest, Pipeline, Rate, Source
+from retriever._osclock import wall_ns
+from retriever.testing import InMemoryActuator
+
+
+class Counter(Source):
+    """Counts its ticks. ``fault_at`` (s): latch a "sensor" fault at that tick time;
+    ``die_at`` (s): the node process exits at once there (a crash: no clean shutdown)."""
+
+    def __init__(self, fault_at: float = -1.0, die_at: float = -1.0) -> None:
+        self.fault_at, self.die_at = fault_at, die_at
+
+    def step(self, inp: Any) -> float:
+        if self.die_at >= 0 and self.now >= self.die_at:
+            os._exit(17)
+        if self.fault_at >= 0 and abs(self.now - self.fault_at) < 1e-6:
+            self.fault("sensor", f"injected at t={self.now}")
+        return float(self.tick)
+
+
+class Arm(Flow):
+    """Follows the counter through an :class:`InMemoryActuator`. ``marker``: a file
+    the arm appends JSON lines to — ``{"started": ...}`` at its first called step and
+    ``{"safe_stop": wall_ns, "tick": n}`` at each safe action."""
+
+    actuator = True
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+        self.driver = InMemoryActuator(dof=1)
+
+    def _mark(self, **what: Any) -> None:
+        with open(self.marker, "a") as f:
+            f.write(json.dumps(what) + "\n")
+
+    def reset(self) -> None:
+        self.started = False
+
+    def step(self, inp: Any) -> np.ndarray:
+        if not self.started:
+            self.started = True
+            self._mark(started=wall_ns(), tick=self.tick)
+        value = inp.counter if inp.counter is not None else 0.0
+        return self.driver.write(np.array([value]))
+
+    def safe_stop(self) -> None:
+        self.driver.safe_stop()
+        self._mark(safe_stop=wall_ns(), tick=self.tick, writes=len(self.driver.writes))
+
+
+class RealtimeArm(Arm):
+    """The arm as a realtime flow: it never waits for its input (docs/design.md §3.9)."""
+
+    realtime = True
+
+
+def build(
+    marker: str,
+    fault_at: float = -1.0,
+    die_at: float = -1.0,
+    arm_hz: float = 100,
+    realtime: bool = False,
+    staleness: float | None = 0.1,
+) -> Pipeline:
+    sense = Counter(fault_at=fault_at, die_at=die_at, name="counter") @ Rate(hz=50)
+    arm = (RealtimeArm if realtime else Arm)(marker, name="arm") @ Rate(hz=arm_hz)
+    with Pipeline("DoraSafety") as pipe:
+        sense.then(arm, sync=Latest(staleness=staleness))
+    return pipe
+
+
+def from_env() -> Pipeline:
+    """The program ``retriever run`` loads in the SIGINT test."""
+    return build(os.environ["DORA_TEST_MARKER"], staleness=None)
