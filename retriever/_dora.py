@@ -40,7 +40,7 @@ from ._engine import Engine, validate_events
 from ._errors import ConfigError, RetrieverError
 from ._ir import GraphIR
 from ._optional import require
-from ._osclock import monotonic_ns, wall_ns
+from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
 from ._pipeline import BUILTIN_EVENTS, Pipeline
 from ._result import RunResult
 from ._time import Clock
@@ -48,6 +48,7 @@ from ._time import Clock
 __all__ = [
     "DEPLOY_ENV",
     "Deployment",
+    "DoraCluster",
     "DoraNodeError",
     "NodeSpec",
     "dataflow_yaml",
@@ -484,10 +485,19 @@ def _result_from_log(path: str, ir: GraphIR, seed: int, semantics: str, until: f
 
 
 class _Launch:
-    """The dora process of one run, its bounded wait and the signal forwarding."""
+    """The dora process of one run, its bounded wait and the signal forwarding.
+    ``stop_cmd``: how to stop the dataflow on a coordinator (distributed runs)."""
 
-    def __init__(self, cmd: list[str], cwd: str, env: dict[str, str], out_path: str) -> None:
+    def __init__(
+        self,
+        cmd: list[str],
+        cwd: str,
+        env: dict[str, str],
+        out_path: str,
+        stop_cmd: list[str] | None = None,
+    ) -> None:
         self.out = open(out_path, "ab")  # noqa: SIM115 - closed in close()
+        self.env, self.cwd, self.stop_cmd = env, cwd, stop_cmd
         self.proc = subprocess.Popen(
             cmd, cwd=cwd, env=env, stdout=self.out, stderr=subprocess.STDOUT, start_new_session=True
         )
@@ -497,6 +507,21 @@ class _Launch:
         """Ask dora to stop the dataflow (it sends every node STOP)."""
         with contextlib.suppress(ProcessLookupError):
             self.proc.send_signal(signal.SIGINT)
+        if self.stop_cmd is not None:
+            threading.Thread(target=self._stop_on_coordinator, daemon=True).start()
+
+    def _stop_on_coordinator(self) -> None:
+        assert self.stop_cmd is not None
+        with contextlib.suppress(OSError, subprocess.TimeoutExpired):
+            subprocess.run(
+                self.stop_cmd,
+                cwd=self.cwd,
+                env=self.env,
+                stdout=self.out,
+                stderr=subprocess.STDOUT,
+                timeout=20,
+                check=False,
+            )
 
     def wait(self, timeout_s: float) -> int | None:
         end = monotonic_ns() + round(timeout_s * 1e9)
@@ -649,22 +674,20 @@ def _launch(
     env = dict(os.environ)
     env["HOME"] = home  # dora keeps its state under ~/.config/dora
     env.setdefault("DORA_LOG_LEVEL", "warn")
+    stop_cmd = None
     if dep.distributed:
-        cmd = [
-            dora,
-            "start",
-            yml,
-            "--attach",
+        flow_name = f"retriever-{os.getpid()}-{wall_ns() % 10**9}"
+        coord = [
             "--coordinator-addr",
             str(dep.coordinator),
             "--coordinator-port",
             str(dep.coordinator_port),
-            "--name",
-            f"retriever-{os.getpid()}",
         ]
+        cmd = [dora, "start", yml, "--attach", *coord, "--name", flow_name]
+        stop_cmd = [dora, "stop", flow_name, *coord, "--grace-duration", "3s"]
     else:
         cmd = [dora, "run", yml]
-    launch = _Launch(cmd, rundir, env, os.path.join(rundir, "dora.log"))
+    launch = _Launch(cmd, rundir, env, os.path.join(rundir, "dora.log"), stop_cmd)
     previous: dict[int, Any] = {}
     main = threading.current_thread() is threading.main_thread()
 
@@ -679,6 +702,8 @@ def _launch(
                 previous[sig] = signal.signal(sig, on_signal)
         budget = dep.start_delay + float(until) + dep.grace
         rc = launch.wait(budget)
+        if rc is None and launch.stopped_by is None:
+            launch.stopped_by = None  # the budget ran out: a node or machine is gone
         if rc is None:  # the dataflow outlived its budget: stop it, then end it
             launch.interrupt()
             rc = launch.wait(10.0)
@@ -733,3 +758,128 @@ def _launch(
     if stopped:
         res.stats["stopped_by"] = stopped
     return res
+
+
+# -- a cluster of daemons for tests and experiments -------------------------------------------
+
+
+class DoraCluster:
+    """A dora coordinator and one daemon per machine, started inside network namespaces
+    (``argv_in(i, argv)`` wraps a command for machine i, e.g. ``NetnsPair.argv``).
+    The coordinator runs on machine 0 and binds ``addrs[0]``; daemon i is
+    ``--machine-id machines[i]`` and listens for zenoh on ``addrs[i]:5456`` with
+    multicast scouting off. :meth:`close` ends every process it started."""
+
+    def __init__(
+        self,
+        argv_in: Any,
+        addrs: tuple[str, ...],
+        machines: tuple[str, ...],
+        home: str,
+        *,
+        timeout: float = 30.0,
+    ) -> None:
+        self.dora = _dora_cli()
+        self.addrs, self.machines = addrs, machines
+        self.env = dict(os.environ, HOME=home)
+        os.makedirs(home, exist_ok=True)
+        self.out = open(os.path.join(home, "cluster.log"), "ab")  # noqa: SIM115 - close()
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.daemons: list[subprocess.Popen[bytes]] = []
+        self._argv_in = argv_in
+        try:
+            self._start(
+                argv_in(
+                    0,
+                    [
+                        self.dora,
+                        "coordinator",
+                        "--interface",
+                        addrs[0],
+                        "--store",
+                        "memory",
+                        "--quiet",
+                    ],
+                )
+            )
+            for i, (addr, machine) in enumerate(zip(addrs, machines, strict=True)):
+                p = self._start(
+                    argv_in(
+                        i,
+                        [
+                            self.dora,
+                            "daemon",
+                            "--machine-id",
+                            machine,
+                            "--coordinator-addr",
+                            addrs[0],
+                            "--zenoh-no-multicast",
+                            "--zenoh-listen",
+                            f"{addr}:5456",
+                        ],
+                    )
+                )
+                self.daemons.append(p)
+            self._wait_ready(timeout)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, argv: list[str]) -> subprocess.Popen[bytes]:
+        p = subprocess.Popen(
+            argv, env=self.env, stdout=self.out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+        self.procs.append(p)
+        return p
+
+    def _wait_ready(self, timeout: float) -> None:
+        end = monotonic_ns() + round(timeout * 1e9)
+        status = ""
+        while monotonic_ns() < end:
+            out = subprocess.run(
+                self._argv_in(
+                    0, [self.dora, "cluster", "status", "--coordinator-addr", self.addrs[0]]
+                ),
+                env=self.env,
+                capture_output=True,
+                text=True,
+                timeout=20,
+                check=False,
+            )
+            status = out.stdout
+            lines = status.splitlines()
+            if all(any(ln.startswith(f"{m}-") for ln in lines) for m in self.machines):
+                return
+            for p in self.procs:
+                if p.poll() is not None:
+                    raise ConfigError(f"dora cluster: {p.args!r} exited with {p.returncode}")
+            sleep_until_ns(monotonic_ns() + 200_000_000)
+        raise ConfigError(f"dora cluster: daemons not registered in {timeout} s: {status!r}")
+
+    def kill_daemon(self, i: int) -> None:
+        """SIGKILL machine i's daemon (its machine "disappears")."""
+        p = self.daemons[i]
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=10)
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGTERM)
+        for p in reversed(self.procs):
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=5)
+        self.procs.clear()
+        self.out.close()
+
+    def __enter__(self) -> DoraCluster:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -55,6 +55,10 @@ class _Stop(Exception):
     """The dataflow was stopped (dora STOP, SIGINT, SIGTERM)."""
 
 
+class _Lost(Exception):
+    """This node can no longer reach its dora daemon."""
+
+
 class NodeRun:
     """One dora node's share of a run."""
 
@@ -147,6 +151,7 @@ class NodeRun:
         self.cur_key = INF
         self.stop_reason: str | None = None
         self.closed = False
+        self.disconnected: str | None = None
         self.late_steps = 0
         # The schedule: (key, prio, order, payload) as in the sim (events before Rate ticks).
         self.heap: list[tuple[int, int, int, Any]] = []
@@ -199,10 +204,10 @@ class NodeRun:
             self._push_event(key, name)
         if name in self.events_to:
             self.n_ev_sent += 1
-            self.node.send_output("ev", self.pa.array([key], type=self.pa.int64()), {"n": name})
+            self._out("ev", self.pa.array([key], type=self.pa.int64()), {"n": name})
 
     def _send_fault(self, fault: Fault) -> None:
-        self.node.send_output(
+        self._out(
             "fault", self.pa.array([0], type=self.pa.int64()), {"f": json.dumps(fault.to_dict())}
         )
 
@@ -226,7 +231,7 @@ class NodeRun:
         else:
             md["c"] = "b"
             data = pa.array(np.frombuffer(encode(v), dtype=np.uint8))
-        self.node.send_output(out_id, data, md)
+        self._out(out_id, data, md)
 
     @staticmethod
     def _value(value: Any, md: dict[str, Any]) -> Any:
@@ -241,6 +246,16 @@ class NodeRun:
             return arr
         return decode(value.to_numpy(zero_copy_only=False).tobytes())
 
+    def _out(self, output: str, data: Any, md: dict[str, Any] | None = None) -> None:
+        """Send on a dora output. A failure means this node lost its daemon (its
+        machine went away): sending stops and the loop ends the node (``_Lost``)."""
+        if self.disconnected is not None:
+            return
+        try:
+            self.node.send_output(output, data, md)
+        except RuntimeError as e:
+            self.disconnected = f"{output}: {e}".splitlines()[0]
+
     def _announce(self, force: bool = False) -> None:
         """Send this node's watermark if it moved: the smallest tag key at which a
         local flow can still step (outputs are later, so every tag up to it is final)."""
@@ -254,7 +269,7 @@ class NodeRun:
 
     def _send_wm(self, wm: int) -> None:
         counts = [self.n_ev_sent, *(self.sent[i] for _, i in self.out)]
-        self.node.send_output("wm", self.pa.array([wm, *counts], type=self.pa.int64()))
+        self._out("wm", self.pa.array([wm, *counts], type=self.pa.int64()))
 
     def _events_bound(self) -> int:
         """The smallest tag key at which a remote event could still arrive."""
@@ -355,6 +370,8 @@ class NodeRun:
                 self._handle(e)
         if self.stop_reason is not None:
             raise _Stop
+        if self.disconnected is not None:
+            raise _Lost(self.disconnected)
         self._announce()
 
     def _closed(self) -> None:
@@ -383,20 +400,23 @@ class NodeRun:
             self._announce(force=True)
             self._loop()
             status["ended"] = "until"
-        except _Stop:
-            status["ended"] = "stopped"
-            status["stopped_by"] = self.stop_reason
+        except (_Stop, _Lost) as e:
+            lost = isinstance(e, _Lost)
+            status["ended"] = "disconnected" if lost else "stopped"
+            if lost:
+                status["detail"] = str(e)
+            else:
+                status["stopped_by"] = self.stop_reason
             stopped = []
             for act in self.actuators:  # safe actions first, then the log
                 try:
                     act.safe_stop()
                     stopped.append(getattr(act, "name", type(act).__name__))
-                except Exception as e:  # one broken actuator must not stop the others
-                    status.setdefault("safe_stop_errors", []).append(f"{type(e).__name__}: {e}")
+                except Exception as err:  # one broken actuator must not stop the others
+                    status.setdefault("safe_stop_errors", []).append(f"{type(err).__name__}: {err}")
             status["safe_stop"] = stopped
-            self.writer.stats(
-                {"dora_node": self.name, "stopped_by": self.stop_reason, "safe_stop": stopped}, 0
-            )
+            why = f"disconnected: {e}" if lost else self.stop_reason
+            self.writer.stats({"dora_node": self.name, "stopped_by": why, "safe_stop": stopped}, 0)
         except Exception as e:
             status["ended"] = "error"
             notes = "; ".join(getattr(e, "__notes__", []))
@@ -420,7 +440,7 @@ class NodeRun:
         if self.name == names[0]:
             t0 = max(self.start_wall, wall_ns() + START_MARGIN_NS)
             if len(names) > 1:
-                self.node.send_output("t0", self.pa.array([t0], type=self.pa.int64()))
+                self._out("t0", self.pa.array([t0], type=self.pa.int64()))
             return t0
         end = monotonic_ns() + START_TIMEOUT_NS
         while monotonic_ns() < end:

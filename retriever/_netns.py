@@ -14,8 +14,10 @@ Both need root (CAP_SYS_ADMIN / CAP_NET_ADMIN) and the ``unshare`` and ``ip`` to
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import subprocess
 from collections.abc import Sequence
 
@@ -95,10 +97,29 @@ class NetnsPair:
         """``argv`` run inside namespace ``which`` (0 or 1)."""
         return ["ip", "netns", "exec", self.names[which], *argv]
 
+    def pids(self, which: int) -> list[int]:
+        """The processes running in namespace ``which``."""
+        out = subprocess.run(
+            ["ip", "netns", "pids", self.names[which]],
+            capture_output=True,
+            text=True,
+            timeout=20,
+            check=False,
+        )
+        return [int(p) for p in out.stdout.split()]
+
+    def kill_all(self, which: int) -> None:
+        """SIGKILL every process in namespace ``which`` (the machine is gone)."""
+        for pid in self.pids(which):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGKILL)
+
     def close(self) -> None:
-        """Delete the namespaces (the veth pair goes with them). Idempotent."""
+        """End every process still in the namespaces, then delete them (the veth
+        pair goes with them). Idempotent."""
         while self._made:
             ns = self._made.pop()
+            self.kill_all(self.names.index(ns))
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=20, check=False)
 
     def __enter__(self) -> NetnsPair:

@@ -107,7 +107,39 @@ def realtime_run(out: str) -> dict[str, Any]:
     return _safety(out, 2.0, realtime=True, arm_hz=200, staleness=None)
 
 
+def _deploy(out: str, coordinator: str, nodes: list[tuple[str, list[str], str]]) -> str:
+    path = os.path.join(out, "deploy.toml")
+    with open(path, "w") as f:
+        f.write(f"[dora]\ncoordinator = {json.dumps(coordinator)}\ngrace = 8.0\n")
+        for name, group, machine in nodes:
+            f.write(f"\n[[dora.nodes]]\nname = {json.dumps(name)}\n")
+            f.write(f"flows = {json.dumps(group)}\nmachine = {json.dumps(machine)}\n")
+    return path
+
+
+def two_canonical(out: str, coordinator: str) -> dict[str, Any]:
+    """The canonical agent on two machines: the robot PC runs the camera and the
+    controller, the GPU host the rest."""
+    deploy = _deploy(out, coordinator, [
+        ("robot", ["camera_source", "controller_flow"], "robot"),
+        ("gpu", ["belief_memory_flow", "vlm_plan_flow", "exec_monitor_flow", "teleop_flow",
+                 "vla_skill_flow"], "gpu"),
+    ])  # fmt: skip
+    return canonical_run(out, "3", deploy)
+
+
+def two_kill(out: str, coordinator: str) -> dict[str, Any]:
+    """The sensor on the second machine, the arm here; the test kills the second
+    machine's daemon mid-run."""
+    os.environ["RETRIEVER_DORA_DEPLOY"] = _deploy(out, coordinator, [
+        ("sensor", ["counter"], "gpu"), ("control", ["arm"], "robot"),
+    ])  # fmt: skip
+    return _safety(out, 4.0)
+
+
 SCENARIOS = {
+    "two_canonical": two_canonical,
+    "two_kill": two_kill,
     "canonical": canonical_run,
     "fault": fault_run,
     "death": death_run,
