@@ -33,7 +33,7 @@ import sys
 import tempfile
 import threading
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from ._engine import Engine, validate_events
@@ -92,7 +92,11 @@ class Deployment:
       ``dora run`` (a private coordinator-less daemon);
     - ``start_delay``: seconds from launch to the common start time t = 0;
     - ``network``: ``"private"`` (refuse the host network namespace) or ``"host"``;
-    - ``grace``: seconds past ``until`` the launcher waits before stopping the dataflow.
+    - ``grace``: seconds past ``until`` the launcher waits before stopping the dataflow;
+    - ``lost_after``: seconds a producer may stay behind a consumer's deadlines before
+      the consumer stops waiting for it (until it catches up);
+    - ``shm_pool_mb``: each node's dora shared-memory pool (dora's default, 8 MB,
+      cannot carry a message larger than itself; 160 MB carries 64 MB arrays).
     """
 
     nodes: tuple[NodeSpec, ...]
@@ -102,7 +106,7 @@ class Deployment:
     network: str = "private"
     grace: float = 15.0
     lost_after: float = 0.5
-    extra: dict[str, Any] = field(default_factory=dict)
+    shm_pool_mb: int = 160
 
     @property
     def distributed(self) -> bool:
@@ -136,6 +140,7 @@ def load_deployment(
             raise ConfigError(f"dora deployment {where}: no [dora] table")
         table = dict(doc["dora"])
     known = {
+        "shm_pool_mb",
         "nodes",
         "coordinator",
         "coordinator_port",
@@ -210,6 +215,9 @@ def load_deployment(
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ConfigError(f"dora deployment {where}: {key} must be seconds >= 0, got {v!r}")
         num[key] = float(v)
+    shm = table.get("shm_pool_mb", 160)
+    if isinstance(shm, bool) or not isinstance(shm, int) or not 1 <= shm <= 65536:
+        raise ConfigError(f"dora deployment {where}: shm_pool_mb must be an integer of MB >= 1")
     coordinator = table.get("coordinator")
     if coordinator is not None and not isinstance(coordinator, str):
         raise ConfigError(f"dora deployment {where}: coordinator must be an address string")
@@ -226,6 +234,7 @@ def load_deployment(
         network=network,
         grace=num["grace"],
         lost_after=num["lost_after"],
+        shm_pool_mb=shm,
     )
 
 
@@ -302,6 +311,7 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
         "PYTHONPATH": os.pathsep.join(p for p in sys.path if p),
         "PYTHONUNBUFFERED": "1",
         "RETRIEVER_DORA_CWD": os.getcwd(),
+        "DORA_NODE_SHM_POOL_SIZE": str(dep.shm_pool_mb << 20),
     }
     lines = [
         f"# dora dataflow of pipeline {ir.name!r}, written by Retriever (docs/dora.md).",
@@ -431,11 +441,11 @@ def merge_parts(
                 continue
             try:
                 n_msgs = n_steps = 0
-                for m in r.messages():
+                for m, data in r.encoded_messages():
                     if (m.stream, m.seq) in seen_msgs:
                         continue  # a dead node's message, also logged by a consumer
                     seen_msgs.add((m.stream, m.seq))
-                    w.message(m, m.wall_ns, full=m.logged)
+                    w.message(m, m.wall_ns, full=m.logged, encoded=data)
                     n_msgs += 1
                 for s in r.steps():
                     w.step(s)

@@ -781,6 +781,21 @@ class LogReader:
             if stream is None or e[1] == stream:
                 yield self._message(e, values)
 
+    def encoded_messages(self) -> Iterator[tuple[LoggedMessage, bytes | None]]:
+        """Every message in :meth:`messages` order with its value's codec bytes, not
+        decoded (None for an ID-only message; ``value`` is None): for copying logs
+        (the dora backend merges its nodes' logs this way)."""
+        for e in self._msgs:
+            key, stream, seq, t_ns, wall, logged, seg, a, b = e
+            data: bytes | None = None
+            if logged:
+                payload = self._payload(seg, a, b)
+                raw = payload if seg == -2 else _envelope(payload)[1]
+                if raw is None:
+                    raise LogError(f"{self._name}: the value of {stream}#{seq} is missing")
+                data = bytes(raw)
+            yield LoggedMessage(stream, seq, key, t_ns, None, logged=logged, wall_ns=wall), data
+
     def message(self, id: str) -> LoggedMessage:
         """The message with this ID (``"cam.out#3"``); ``KeyError`` if it is not logged."""
         return self.message_index()[id]
