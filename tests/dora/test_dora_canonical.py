@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 from .conftest import ROOT, env, run_private, scenario
 
@@ -113,3 +114,18 @@ def test_default_routes_are_what_counts_as_off_the_machine(tmp_path) -> None:
     assert not routes_off_machine(str(veth), str(lo6))
     assert routes_off_machine(str(veth), str(eth6))
     assert not routes_off_machine(str(veth), str(tmp_path / "absent"))
+
+
+def test_the_docs_example_runs_as_written(tmp_path) -> None:
+    import re
+
+    text = (Path(ROOT) / "docs" / "dora.md").read_text()
+    program = re.findall(r"^```python\n(.*?)^```$", text, re.S | re.M)[0]
+    (tmp_path / "agent.py").write_text(program)
+    e = env()
+    e.pop("PYTHONPATH", None)  # the installed package, as a reader has it
+    done = run_private([sys.executable, "agent.py"], cwd=str(tmp_path), env=e)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stdout.splitlines()
+    assert lines[0] == "field: 300 steps in 2 s (backend=dora, seed=0)"
+    assert (tmp_path / "field.mcap").exists()
