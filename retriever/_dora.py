@@ -330,25 +330,32 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
         lines.append("    env:")
         for k, v in env.items():
             lines.append(f"      {k}: {json.dumps(v)}")
-        outputs = [*d["outputs"], "wm", "ev", "fault", "t0"]
+        outputs = [*d["outputs"], "wm", "ev", "fault", "t0", "nack"]
         lines.append(f"    outputs: [{', '.join(outputs)}]")
-        inputs: list[tuple[str, str]] = []
+        inputs: list[tuple[str, str, bool]] = []  # (id, source, lossless control input)
         for s in d["inputs"]:
-            inputs.append((s, f"{_producer_node(s, sid, node_of)}/{s}"))
+            inputs.append((s, f"{_producer_node(s, sid, node_of)}/{s}", False))
         for p in d["wm_from"]:
-            inputs.append((f"w_{p}", f"{p}/wm"))
+            inputs.append((f"w_{p}", f"{p}/wm", True))
         for p in d["events_from"]:
-            inputs.append((f"e_{p}", f"{p}/ev"))
+            inputs.append((f"e_{p}", f"{p}/ev", True))
         for p in names:
             if p != name:
-                inputs.append((f"f_{p}", f"{p}/fault"))
+                inputs.append((f"f_{p}", f"{p}/fault", True))
+        for c in names:  # consumers of this node's streams ask it to resend lost ones
+            if c != name and set(wired["nodes"][c]["inputs"]) & set(d["outputs"]):
+                inputs.append((f"n_{c}", f"{c}/nack", True))
         if name != names[0]:  # the first node announces the common start time
-            inputs.append(("t0", f"{names[0]}/t0"))
+            inputs.append(("t0", f"{names[0]}/t0", True))
         if inputs:
             lines.append("    inputs:")
-            for k, v in inputs:
-                # Never drop: a stream's IDs are positions, a lost message a lost ID.
-                lines.append(f"      {k}: {{source: {v}, queue_size: {QUEUE_SIZE}}}")
+            for k, v, control in inputs:
+                # Data takes dora's direct zenoh path (shared memory for large arrays),
+                # which can drop under load: a consumer asks for what is missing (nack).
+                # Control messages take the daemon path, which does not drop
+                # ("backpressure"); they are small.
+                policy = ", queue_policy: backpressure" if control else ""
+                lines.append(f"      {k}: {{source: {v}, queue_size: {QUEUE_SIZE}{policy}}}")
     return "\n".join(lines) + "\n"
 
 

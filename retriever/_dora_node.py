@@ -39,7 +39,7 @@ from ._ir import GraphIR
 from ._logprogram import pipeline_from_log
 from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
 from ._pipeline import BUILTIN_EVENTS
-from ._records import MICRO_BITS, Fault, tag_key
+from ._records import MICRO_BITS, Fault, R, tag_key
 
 __all__ = ["NodeRun", "main"]
 
@@ -47,7 +47,9 @@ INF = 1 << 62
 DEFAULT_MAX_WAIT_NS = 50_000_000
 _POLL_S = 0.005
 RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
-START_MARGIN_NS = 300_000_000  # from the last node up to t = 0
+START_MARGIN_NS = 500_000_000
+NACK_AFTER_NS = 30_000_000  # a message this overdue is asked for again
+NACK_MAX = 256  # sequence numbers per nack  # from the last node up to t = 0
 START_TIMEOUT_NS = 60_000_000_000
 
 
@@ -103,7 +105,7 @@ class NodeRun:
             seed=run["seed"],
             semantics=run["semantics"],
             on_error=run["on_error"],
-            writer=self.writer,
+            writer=None,  # the node logs each step after sending its outputs (_log_new)
             on_event=self._on_event,
             wall_start=self._wall_start,
         )
@@ -119,6 +121,19 @@ class NodeRun:
         by_id = {i: s for s, i in sid.items()}
         self.out: list[tuple[Any, str]] = [(eng.streams[by_id[i]], i) for i in me["outputs"]]
         self.sent = {i: 0 for _, i in self.out}
+        # Who receives what: per output its consumer nodes; the nodes waiting on our wm.
+        self.consumers_of = {
+            i: {n for n, d in wired["nodes"].items() if i in d["inputs"]} for _, i in self.out
+        }
+        self.wm_receivers = {n for n, d in wired["nodes"].items() if name in d["wm_from"]}
+        self.n_logged = 0
+        self.n_drops = 0
+        self.out_by_id = {i: stream for stream, i in self.out}
+        self.nacked: dict[str, int] = {}  # input -> last nack (monotonic ns)
+        self.nacks = self.resent = 0
+        self.late_why = {"dead": 0, "lost": 0, "max_wait": 0}
+        self.closed_by: str | None = None
+        self.ready: set[str] = set()  # nodes that said they are up (the first node)
         self.inputs = {i: eng.streams[s] for s, i in sid.items() if i in set(me["inputs"])}
         self.early: dict[str, dict[int, tuple[int, int, Any]]] = {i: {} for i in self.inputs}
         # The remote ports of each local flow: (port, producer node); "asap" producers
@@ -134,13 +149,14 @@ class NodeRun:
         # Watermarks heard: node -> effective tag key; pending ones wait for their messages.
         self.wm_from: list[str] = list(me["wm_from"])
         self.wm = {p: -1 for p in self.wm_from}
-        self.wm_pending: dict[str, list[tuple[int, int, dict[str, int]]]] = {
+        self.wm_pending: dict[str, list[tuple[int, int, dict[str, int], int]]] = {
             p: [] for p in self.wm_from
         }
         self.got: dict[str, int] = dict.fromkeys(self.inputs, 0)
         self.got_ev: dict[str, int] = dict.fromkeys(me["events_from"], 0)
         self.events_from = list(me["events_from"])
         self.outputs_of = {n: d["outputs"] for n, d in wired["nodes"].items()}
+        self.producer_of = {i: n for n, outs in self.outputs_of.items() for i in outs}
         self.dead: set[str] = set()  # input closed before its final watermark
         self.timed_out: dict[str, int] = {}  # node -> first missed wait (monotonic ns)
         self.lost: set[str] = set()
@@ -212,17 +228,27 @@ class NodeRun:
         )
 
     # -- messages ------------------------------------------------------------------------
-    def _send_outputs(self) -> None:
-        for stream, i in self.out:
+    def _send_outputs(self, promise: int | None = None) -> None:
+        """Send the local outputs remote nodes consume that are not sent yet. With
+        ``promise`` (the watermark as of now), each carries it with the message counts
+        it covers, so a consumer need not wait for a separate ``wm`` message."""
+        new = [(stream, i) for stream, i in self.out if self.sent[i] < len(stream)]
+        if not new:
+            return
+        md_wm: dict[str, Any] = {}
+        if promise is not None:
+            counts = [self.n_ev_sent, *(len(stream) for stream, _ in self.out)]
+            md_wm = {"w": promise, "wc": counts}
+        for stream, i in new:
             n = len(stream)
             while self.sent[i] < n:
-                self._send(stream, i, self.sent[i])
+                self._send(stream, i, self.sent[i], md_wm)
                 self.sent[i] += 1
 
-    def _send(self, stream: Any, out_id: str, i: int) -> None:
+    def _send(self, stream: Any, out_id: str, i: int, extra: dict[str, Any]) -> None:
         pa = self.pa
         v = stream.values[i]
-        md: dict[str, Any] = {"k": stream.keys[i], "t": stream.ts[i], "q": i}
+        md: dict[str, Any] = {"k": stream.keys[i], "t": stream.ts[i], "q": i, **extra}
         if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
             md["c"] = "a"
             md["dt"] = v.dtype.str
@@ -232,6 +258,31 @@ class NodeRun:
             md["c"] = "b"
             data = pa.array(np.frombuffer(encode(v), dtype=np.uint8))
         self._out(out_id, data, md)
+
+    def _log_new(self) -> None:
+        """Log the records made since the last call and the messages they output
+        (after their messages were sent: encoding a large value for the log never
+        delays its consumers)."""
+        eng, w = self.engine, self.writer
+        raw = eng.raw
+        if self.n_logged < len(raw):
+            eng.writer = w
+            try:
+                for rec in raw[self.n_logged :]:
+                    eng.write_step(rec)
+                    outs = rec[R.outs]
+                    if outs is None:
+                        continue
+                    rt = eng.rt_list[rec[R.flow]]
+                    pairs = ((rt.out_stream, outs),) if type(outs) is int else outs
+                    for stream, i in pairs:
+                        w.message(stream.message(i), rec[R.wall_end], full=rt.log_full)
+            finally:
+                eng.writer = None
+            self.n_logged = len(raw)
+        while self.n_drops < len(eng.drops):
+            w.drop(eng.drops[self.n_drops])
+            self.n_drops += 1
 
     @staticmethod
     def _value(value: Any, md: dict[str, Any]) -> Any:
@@ -256,13 +307,16 @@ class NodeRun:
         except RuntimeError as e:
             self.disconnected = f"{output}: {e}".splitlines()[0]
 
-    def _announce(self, force: bool = False) -> None:
-        """Send this node's watermark if it moved: the smallest tag key at which a
-        local flow can still step (outputs are later, so every tag up to it is final)."""
+    def _watermark(self, cur_key: int) -> int:
+        """The smallest tag key at which a local flow can still step (outputs are
+        later, so every tag up to it is final); ``cur_key``: a tag still running."""
         nxt = self.heap[0][0] if self.heap else INF
-        wm = min(nxt, self.cur_key, self._events_bound())
-        if self.arrival:
-            wm -= 1  # outputs are visible at their step's own tag
+        wm = min(nxt, cur_key, self._events_bound())
+        return wm - 1 if self.arrival else wm  # arrival: outputs at their step's tag
+
+    def _announce(self, force: bool = False) -> None:
+        """Send this node's watermark on ``wm`` if it moved."""
+        wm = self._watermark(self.cur_key)
         if wm > self.announced or force:
             self.announced = wm
             self._send_wm(wm)
@@ -282,22 +336,61 @@ class NodeRun:
         return b
 
     def _apply_wm(self, p: str) -> None:
+        """Apply the highest watermark of ``p`` whose messages have all arrived (they
+        come on other dora paths, and a data message may carry one too)."""
         pend = self.wm_pending[p]
+        if not pend:
+            return
         outs = self.outputs_of[p]
-        moved = False
-        while pend:
-            wm, n_ev, counts = pend[0]
-            if p in self.got_ev and self.got_ev[p] < n_ev:
-                break
+        best = self.wm[p]
+        n_got_ev = self.got_ev.get(p)
+        for wm, n_ev, counts, _ in pend:
+            if wm <= best or (n_got_ev is not None and n_got_ev < n_ev):
+                continue
             if any(self.got[i] < counts[i] for i in outs if i in self.got):
-                break
-            pend.pop(0)
-            if wm > self.wm[p]:
-                self.wm[p] = wm
-                moved = True
-        if moved:
+                continue
+            best = wm
+        if best > self.wm[p]:
+            self.wm[p] = best
             self.timed_out.pop(p, None)
             self.lost.discard(p)
+        self.wm_pending[p] = [e for e in pend if e[0] > best]
+
+    def _repair(self) -> None:
+        """Ask producers to resend data messages a watermark says were sent but that
+        have not arrived ``NACK_AFTER_NS`` later (dora's direct path can drop them)."""
+        now = monotonic_ns()
+        for p, pend in self.wm_pending.items():
+            if not pend or p in self.dead:
+                continue
+            newest = max(pend, key=lambda e: e[0])
+            if now - newest[3] < NACK_AFTER_NS:
+                continue
+            for i, n in newest[2].items():
+                have = self.got.get(i)
+                if have is None or have >= n or now - self.nacked.get(i, 0) < NACK_AFTER_NS:
+                    continue
+                missing = [q for q in range(have, n) if q not in self.early[i]][:NACK_MAX]
+                if missing:
+                    self.nacked[i] = now
+                    self.nacks += len(missing)
+                    self._out(
+                        "nack",
+                        self.pa.array([0], type=self.pa.int64()),
+                        {"p": p, "o": i, "q": missing},
+                    )
+
+    def _resend(self, md: dict[str, Any]) -> None:
+        if md.get("p") != self.name:
+            return
+        out_id = md["o"]
+        stream = self.out_by_id.get(out_id)
+        if stream is None:
+            return
+        for q in md["q"]:
+            if 0 <= int(q) < self.sent[out_id]:
+                self.resent += 1
+                self._send(stream, out_id, int(q), {})
 
     def _handle(self, ev: dict[str, Any]) -> None:
         kind = ev["type"]
@@ -311,7 +404,7 @@ class NodeRun:
                 vals = ev["value"].to_pylist()
                 outs = self.outputs_of[p]
                 self.wm_pending[p].append(
-                    (vals[0], vals[1], dict(zip(outs, vals[2:], strict=True)))
+                    (vals[0], vals[1], dict(zip(outs, vals[2:], strict=True)), monotonic_ns())
                 )
                 self._apply_wm(p)
             elif iid.startswith("e_"):
@@ -322,6 +415,10 @@ class NodeRun:
                 if self.subs.get(name) or name in BUILTIN_EVENTS:
                     self._push_event(key, name)
                 self._apply_wm(p)
+            elif iid.startswith("n_"):
+                self._resend(md)
+            elif iid.startswith("f_") and "ready" in md:
+                self.ready.add(md["ready"])
             elif iid.startswith("f_"):
                 f = Fault.from_dict(json.loads(md["f"]))
                 # Latched in another node: safe actions here, recorded where raised.
@@ -334,6 +431,7 @@ class NodeRun:
                     self.dead.add(p)
         elif kind == "STOP":
             if ev.get("id") == "ALL_INPUTS_CLOSED":  # upstream ended or died: run on
+                self.closed_by = "ALL_INPUTS_CLOSED"
                 self._closed()
             elif self.stop_reason is None:
                 self.stop_reason = "dora stop"
@@ -347,9 +445,14 @@ class NodeRun:
             k, t, v = early.pop(len(stream))
             stream.append(k, t, v)
             self.got[iid] += 1
-        p = next((n for n, outs in self.outputs_of.items() if iid in outs), None)
-        if p is not None and p in self.wm_pending:
-            self._apply_wm(p)
+        p = self.producer_of[iid]
+        if "w" in md:
+            counts = md["wc"]
+            outs = self.outputs_of[p]
+            self.wm_pending[p].append(
+                (int(md["w"]), counts[0], dict(zip(outs, counts[1:], strict=True)), monotonic_ns())
+            )
+        self._apply_wm(p)
 
     def _poll(self, timeout_s: float) -> None:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
@@ -363,7 +466,8 @@ class NodeRun:
                 if ev is not None:
                     batch.append(ev)
                 batch.extend(self.node.drain() or [])
-            except RuntimeError:  # dora: "Channel is closed" once all inputs closed
+            except RuntimeError as err:  # dora: "Channel is closed" once all inputs closed
+                self.closed_by = str(err).splitlines()[0]
                 self._closed()
         for e in batch:
             if e is not None:
@@ -372,6 +476,7 @@ class NodeRun:
             raise _Stop
         if self.disconnected is not None:
             raise _Lost(self.disconnected)
+        self._repair()
         self._announce()
 
     def _closed(self) -> None:
@@ -415,6 +520,7 @@ class NodeRun:
                 except Exception as err:  # one broken actuator must not stop the others
                     status.setdefault("safe_stop_errors", []).append(f"{type(err).__name__}: {err}")
             status["safe_stop"] = stopped
+            self._log_new()
             why = f"disconnected: {e}" if lost else self.stop_reason
             self.writer.stats({"dora_node": self.name, "stopped_by": why, "safe_stop": stopped}, 0)
         except Exception as e:
@@ -422,28 +528,44 @@ class NodeRun:
             notes = "; ".join(getattr(e, "__notes__", []))
             status["error"] = f"{type(e).__name__}: {e}" + (f" ({notes})" if notes else "")
             status["traceback"] = traceback.format_exc()
+            self._log_new()  # what ran before the failing step
             return status
         self.cur_key = INF
         self._log_dead_inputs()
         self._send_outputs()
         self._send_wm(INF)
+        self._log_new()
         status["late_steps"] = self.late_steps
+        status["late_ports"] = self.late_why
+        status["closed_by"] = self.closed_by
+        status["received"] = {
+            self.inputs[i].name: [len(self.inputs[i]), sorted(self.early[i])[:3]]
+            for i in sorted(self.inputs)
+        }
+        status["watermarks"] = {p: self.wm[p] for p in sorted(self.wm)}
+        status["nacked"] = self.nacks
+        status["resent"] = self.resent
+        status["pending_watermarks"] = {p: len(v) for p, v in sorted(self.wm_pending.items())}
         status["dead_inputs"] = sorted(self.dead)
         status["lost_inputs"] = sorted(self.lost | set(self.timed_out))
         return status
 
     def _common_start(self) -> int:
         """The run's t = 0 (wall ns): the launcher's, unless the nodes came up after
-        it; then the first node (by name) names a later one, START_MARGIN after all
-        were up (dora returns from ``Node()`` once every node of the dataflow has)."""
+        it. Every node tells the first node (by name) it is ready (on ``fault``, which
+        every node hears); once all are, that node names t = 0 — the launcher's or
+        ``START_MARGIN`` from now, whichever is later — and sends it on ``t0``."""
         names = sorted(self.run_cfg["wiring"]["nodes"])
-        if self.name == names[0]:
-            t0 = max(self.start_wall, wall_ns() + START_MARGIN_NS)
-            if len(names) > 1:
-                self._out("t0", self.pa.array([t0], type=self.pa.int64()))
-            return t0
+        leader = self.name == names[0]
+        if not leader:
+            self._out("fault", self.pa.array([0], type=self.pa.int64()), {"ready": self.name})
         end = monotonic_ns() + START_TIMEOUT_NS
         while monotonic_ns() < end:
+            if leader and self.ready >= set(names[1:]):
+                t0 = max(self.start_wall, wall_ns() + START_MARGIN_NS)
+                if len(names) > 1:
+                    self._out("t0", self.pa.array([t0], type=self.pa.int64()))
+                return t0
             ev = self.node.next(timeout=0.05)
             if ev is None:
                 if self.stop_reason is not None:
@@ -452,7 +574,8 @@ class NodeRun:
             if ev["type"] == "INPUT" and ev["id"] == "t0":
                 return int(ev["value"].to_pylist()[0])
             self._handle(ev)
-        raise RuntimeError(f"node {self.name}: no start time from node {names[0]} in 60 s")
+        waiting = sorted(set(names[1:]) - self.ready) if leader else [names[0]]
+        raise RuntimeError(f"node {self.name}: no start: waited 60 s for {', '.join(waiting)}")
 
     def _log_dead_inputs(self) -> None:
         """Log what this node received from nodes that died in its last
@@ -523,12 +646,12 @@ class NodeRun:
                 builtin_event(self.engine.supervisor, key, payload)
                 due.extend(rt for rt in self.subs.get(payload, ()) if rt not in due)
         due.sort(key=lambda rt: rt.index)
-        for rt in due:
-            self._step(rt, key, t_ns, deadline)
+        for n, rt in enumerate(due, 1):
+            self._step(rt, key, t_ns, deadline, n == len(due))
         self.cur_key = INF
         self._announce()
 
-    def _step(self, rt: FlowRT, key: int, t_ns: int, deadline: int) -> None:
+    def _step(self, rt: FlowRT, key: int, t_ns: int, deadline: int, last: bool) -> None:
         late: list[str] = []
         if not self.arrival:
             end = deadline + self.max_wait_ns[rt.index]
@@ -536,10 +659,12 @@ class NodeRun:
                 while self.wm[p] < key:
                     if p in self.dead or p in self.lost:
                         late.append(port)
+                        self.late_why["dead" if p in self.dead else "lost"] += 1
                         break
                     now = monotonic_ns()
                     if now >= end:
                         late.append(port)
+                        self.late_why["max_wait"] += 1
                         first = self.timed_out.setdefault(p, now)
                         if now - first >= self.lost_after_ns:
                             self.lost.add(p)
@@ -554,7 +679,8 @@ class NodeRun:
             done = eng.run_step(rt, key, t_ns, frozenset(late))
             if done is not None:
                 eng.finish(*done)
-        self._send_outputs()
+        self._send_outputs(self._watermark(INF if last else key))
+        self._log_new()
 
 
 def main(argv: list[str] | None = None) -> int:
