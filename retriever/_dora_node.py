@@ -48,6 +48,8 @@ DEFAULT_MAX_WAIT_NS = 50_000_000
 _POLL_S = 0.005
 RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 500_000_000
+SEND_RETRY_NS = 50_000_000
+SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
 NACK_AFTER_NS = 30_000_000  # a message this overdue is asked for again
 NACK_MAX = 256  # sequence numbers per nack  # from the last node up to t = 0
 START_TIMEOUT_NS = 60_000_000_000
@@ -304,8 +306,14 @@ class NodeRun:
             return
         try:
             self.node.send_output(output, data, md)
-        except RuntimeError as e:
-            self.disconnected = f"{output}: {e}".splitlines()[0]
+        except RuntimeError:
+            # Once more, a little later: a full shared-memory pool frees as consumers
+            # release buffers; a daemon that is gone stays gone.
+            sleep_until_ns(monotonic_ns() + SEND_RETRY_NS)
+            try:
+                self.node.send_output(output, data, md)
+            except RuntimeError as e:
+                self.disconnected = f"{output}: {e}".splitlines()[0]
 
     def _watermark(self, cur_key: int) -> int:
         """The smallest tag key at which a local flow can still step (outputs are
@@ -439,12 +447,15 @@ class NodeRun:
     def _message(self, iid: str, value: Any, md: dict[str, Any]) -> None:
         stream = self.inputs[iid]
         q = int(md["q"])
+        if q < len(stream):
+            return  # a resent copy of a message that arrived after all
         early = self.early[iid]
         early[q] = (int(md["k"]), int(md["t"]), self._value(value, md))
         while len(stream) in early:  # append in sequence order (IDs are positions)
             k, t, v = early.pop(len(stream))
-            stream.append(k, t, v)
+            i = stream.append(k, t, v)
             self.got[iid] += 1
+            self._release(stream, i - 1)
         p = self.producer_of[iid]
         if "w" in md:
             counts = md["wc"]
@@ -453,6 +464,20 @@ class NodeRun:
                 (int(md["w"]), counts[0], dict(zip(outs, counts[1:], strict=True)), monotonic_ns())
             )
         self._apply_wm(p)
+
+    @staticmethod
+    def _release(stream: Any, i: int) -> None:
+        """Move message ``i`` out of dora's shared memory once a newer one arrived: a
+        stream keeps every message, and a pool whose buffers stay referenced fills up
+        (then the producer's next large send fails). The newest stays zero-copy; the
+        copy holds the same bytes (same hash, same trace)."""
+        if i < 0:
+            return
+        v = stream.values[i]
+        if type(v) is np.ndarray and v.nbytes >= SHM_MIN_BYTES and not v.flags.owndata:
+            c = v.copy()
+            c.flags.writeable = False
+            stream.values[i] = c
 
     def _poll(self, timeout_s: float) -> None:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""

@@ -235,7 +235,7 @@ def test_run_bad_program_and_bad_arguments_are_1(
     prog = write(tmp_path, "good.py", GOOD)
     code, _, err = cli(capsys, "run", f"{prog}:build", "--until", "1", "--backend", "warp")
     assert code == EXIT_FAILED
-    assert err == "retriever: unknown backend 'warp'; available: sim, trio\n"
+    assert err == "retriever: unknown backend 'warp'; available: dora, sim, trio\n"
     with pytest.raises(SystemExit) as exc:
         main(["run", f"{prog}:build", "--until", "-1"])
     assert exc.value.code == EXIT_FAILED

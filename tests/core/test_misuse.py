@@ -127,7 +127,7 @@ def test_bad_flow_name() -> None:
 def test_bad_run_arguments() -> None:
     with Pipeline("P") as p:
         p.add(Src() @ Rate(hz=1))
-    with pytest.raises(ConfigError, match="unknown backend 'simulated'; available: sim"):
+    with pytest.raises(ConfigError, match="unknown backend 'simulated'; available: dora, sim"):
         p.run(backend="simulated", until=1.0)
     with pytest.raises(ConfigError, match="run: until must be finite seconds"):
         p.run(until=float("inf"))

@@ -84,3 +84,26 @@ def build(
 def from_env() -> Pipeline:
     """The program ``retriever run`` loads in the SIGINT test."""
     return build(os.environ["DORA_TEST_MARKER"], staleness=None)
+
+
+class Frames(Source):
+    """``n`` float64 values per tick: an array on dora's shared-memory path (>= 4 KB)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def step(self, inp: Any) -> np.ndarray:
+        return np.full(self.n, float(self.tick)) + self.rng.normal(0, 1, self.n)
+
+
+class FrameSum(Flow):
+    def step(self, inp: Any) -> float:
+        return 0.0 if inp.frames is None else float(inp.frames.sum())
+
+
+def build_frames(n: int = 32768) -> Pipeline:
+    src = Frames(n, name="frames") @ Rate(hz=20)
+    dst = FrameSum(name="frame_sum") @ Rate(hz=20, phase=0.025)
+    with Pipeline("DoraFrames") as pipe:
+        src.then(dst, sync=Latest())
+    return pipe

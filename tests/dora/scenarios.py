@@ -137,7 +137,26 @@ def two_kill(out: str, coordinator: str) -> dict[str, Any]:
     return _safety(out, 4.0)
 
 
+FRAME = 32768  # float64 values: 256 KB, on dora's shared-memory path
+
+
+def frames_run(out: str) -> dict[str, Any]:
+    """256 KB arrays at 20 Hz, zero-copy through dora's shared memory."""
+    log = os.path.join(out, "frames.mcap")
+    res = flows.build_frames(FRAME).run(backend="dora", until=2.0, log=log, max_wait=1.0)
+    sim = flows.build_frames(FRAME).run(until=2.0)
+    return {
+        "same": _trace(res) == _trace(sim),
+        "diff": _first_diff(_trace(res), _trace(sim)),
+        "steps": len(_trace(res)),
+        "late": sum(1 for r in res.steps() if r.late),
+        "nodes": {n: s["ended"] for n, s in res.stats["nodes"].items()},
+        "divergences": len(replay(log, flows.build_frames(FRAME)).divergences),
+    }
+
+
 SCENARIOS = {
+    "frames": frames_run,
     "two_canonical": two_canonical,
     "two_kill": two_kill,
     "canonical": canonical_run,

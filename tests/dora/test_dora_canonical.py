@@ -129,3 +129,32 @@ def test_the_docs_example_runs_as_written(tmp_path) -> None:
     lines = done.stdout.splitlines()
     assert lines[0] == "field: 300 steps in 2 s (backend=dora, seed=0)"
     assert (tmp_path / "field.mcap").exists()
+
+
+def test_arrays_travel_through_shared_memory_with_the_sim_trace(tmp_path) -> None:
+    r = scenario("frames", str(tmp_path))
+    assert r["nodes"] == {"frames": "until", "frame_sum": "until"}
+    assert r["steps"] == 80 and r["late"] == 0
+    assert r["same"], r["diff"]
+    assert r["divergences"] == 0
+
+
+def test_a_received_array_leaves_shared_memory_once_a_newer_one_arrived() -> None:
+    import numpy as np
+
+    from retriever._dora_node import NodeRun
+    from retriever._edges import Stream
+
+    backing = np.arange(2048, dtype=np.float64)  # stands in for a dora buffer
+    s = Stream("cam.out")
+    for k in range(2):
+        view = backing[k * 1024 : (k + 1) * 1024]
+        view.flags.writeable = False
+        s.append(k, k, view)
+    s.append(2, 2, np.zeros(4))  # small: never on the shared-memory path
+    NodeRun._release(s, 0)
+    NodeRun._release(s, 2)
+    assert s.values[0].flags.owndata and not s.values[0].flags.writeable
+    assert np.array_equal(s.values[0], backing[:1024])
+    assert s.values[1].base is backing  # the newest stays zero-copy
+    assert s.values[2].base is None
