@@ -617,6 +617,7 @@ def run_dora(
         if os.path.isdir(rundir):
             shutil.rmtree(rundir)
         os.makedirs(rundir)
+    failed = False
     try:
         return _launch(
             pipe,
@@ -634,8 +635,11 @@ def run_dora(
             log_options=log_options,
             max_wait=max_wait,
         )
+    except DoraNodeError:
+        failed = True  # keep the run directory: the message points into it
+        raise
     finally:
-        if own_dir:
+        if own_dir and not failed:
             shutil.rmtree(rundir, ignore_errors=True)
 
 

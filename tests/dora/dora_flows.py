@@ -17,12 +17,17 @@ from retriever.testing import InMemoryActuator
 
 class Counter(Source):
     """Counts its ticks. ``fault_at`` (s): latch a "sensor" fault at that tick time;
-    ``die_at`` (s): the node process exits at once there (a crash: no clean shutdown)."""
+    ``die_at`` (s): the node process exits at once there (a crash: no clean shutdown);
+    ``raise_at`` (s): the step raises there."""
 
-    def __init__(self, fault_at: float = -1.0, die_at: float = -1.0) -> None:
-        self.fault_at, self.die_at = fault_at, die_at
+    def __init__(
+        self, fault_at: float = -1.0, die_at: float = -1.0, raise_at: float = -1.0
+    ) -> None:
+        self.fault_at, self.die_at, self.raise_at = fault_at, die_at, raise_at
 
     def step(self, inp: Any) -> float:
+        if self.raise_at >= 0 and self.now >= self.raise_at:
+            raise ValueError(f"sensor broke at t={self.now}")
         if self.die_at >= 0 and self.now >= self.die_at:
             os._exit(17)
         if self.fault_at >= 0 and abs(self.now - self.fault_at) < 1e-6:
@@ -70,11 +75,14 @@ def build(
     marker: str,
     fault_at: float = -1.0,
     die_at: float = -1.0,
+    raise_at: float = -1.0,
     arm_hz: float = 100,
     realtime: bool = False,
     staleness: float | None = 0.1,
 ) -> Pipeline:
-    sense = Counter(fault_at=fault_at, die_at=die_at, name="counter") @ Rate(hz=50)
+    sense = Counter(fault_at=fault_at, die_at=die_at, raise_at=raise_at, name="counter") @ Rate(
+        hz=50
+    )
     arm = (RealtimeArm if realtime else Arm)(marker, name="arm") @ Rate(hz=arm_hz)
     with Pipeline("DoraSafety") as pipe:
         sense.then(arm, sync=Latest(staleness=staleness))

@@ -155,7 +155,32 @@ def frames_run(out: str) -> dict[str, Any]:
     }
 
 
+def modes_run(out: str) -> dict[str, Any]:
+    """semantics="arrival" runs; a step that raises ends the run with DoraNodeError;
+    with on_error="fault" it is a fault that stops the arm in the other node."""
+    from retriever._dora import DoraNodeError
+
+    marker = os.path.join(out, "arm.marks")
+    arr = flows.build(marker, staleness=None).run(
+        backend="dora", until=1.0, semantics="arrival", log=os.path.join(out, "arrival.mcap")
+    )
+    try:
+        flows.build(marker, raise_at=0.5).run(backend="dora", until=1.0)
+        raised = None
+    except DoraNodeError as e:
+        raised = str(e)
+    faulted = flows.build(marker, raise_at=0.5).run(backend="dora", until=1.0, on_error="fault")
+    return {
+        "arrival_semantics": arr.semantics,
+        "arrival_steps": {n: c["steps"] for n, c in arr.counts.items()},
+        "raised": raised,
+        "fault_faults": [f.to_dict() for f in faulted.faults],
+        "fault_arm_skips": [r.skipped for r in faulted.steps("arm") if r.tag[0] > 510_000_000],
+    }
+
+
 SCENARIOS = {
+    "modes": modes_run,
     "frames": frames_run,
     "two_canonical": two_canonical,
     "two_kill": two_kill,

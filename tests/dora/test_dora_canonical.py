@@ -39,6 +39,13 @@ def test_canonical_on_dora_one_node_per_flow_gives_the_sim_trace(tmp_path) -> No
     assert info.returncode == 0, info.stderr
     assert "backend dora" in info.stdout
     assert "controller_flow     200 Hz                600" in info.stdout
+    png = tmp_path / "timeline.png"
+    tl = subprocess.run(
+        [sys.executable, "-m", "retriever._cli", "log", "timeline", r["log"], "-o", str(png)],
+        capture_output=True, text=True, env=env(), cwd=ROOT, timeout=120, check=False,
+    )  # fmt: skip
+    assert tl.returncode == 0, tl.stderr
+    assert "7 lanes, 729 steps" in tl.stdout and png.stat().st_size > 10_000
 
 
 def test_retriever_run_backend_dora_with_grouped_nodes(tmp_path) -> None:

@@ -99,3 +99,18 @@ def test_sigint_stops_every_node_safe_actions_first_and_the_log_is_readable(tmp_
         assert r.faults() == []  # stopped by the signal, not by a fault
         stats = r.stats()
     assert {"dora_node": "arm", "stopped_by": stats[0]["stopped_by"], "safe_stop": ["arm"]} in stats
+
+
+def test_arrival_semantics_a_raising_step_and_on_error_fault(tmp_path) -> None:
+    r = scenario("modes", str(tmp_path))
+    assert r["arrival_semantics"] == "arrival"
+    assert r["arrival_steps"] == {"counter": 50, "arm": 100}
+    # on_error="raise": the node's exception, with the flow, tag and tick, raised here.
+    assert r["raised"].startswith(
+        "dora node counter: ValueError: sensor broke at t=0.5 (in step of flow 'counter' "
+        "at tag (500000000, 0) (tick 25))"
+    )
+    # on_error="fault": a flow_error fault there stops the arm here.
+    first = r["fault_faults"][0]
+    assert (first["kind"], first["source"], first["tag"]) == ("flow_error", "counter", [5e8, 0])
+    assert r["fault_arm_skips"] and set(r["fault_arm_skips"]) == {"safety_latched"}
