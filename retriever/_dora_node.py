@@ -167,6 +167,16 @@ class NodeRun:
         self.subs = {ev: [rt for rt in rts if rt.name in local] for ev, rts in eng.subs.items()}
         self.announced = -2
         self.cur_key = INF
+        self.remaining: list[FlowRT] = []  # flows of the running tag not finished yet
+        # Local trigger flows that an event from another node can start.
+        remote_events = {
+            ev
+            for n, d in wired["nodes"].items()
+            if n != name
+            for ev, to in d["events_to"].items()
+            if name in to
+        }
+        self.remote_triggered = [rt for ev in sorted(remote_events) for rt in self.subs.get(ev, ())]
         self.stop_reason: str | None = None
         self.closed = False
         self.disconnected: str | None = None
@@ -315,16 +325,38 @@ class NodeRun:
             except RuntimeError as e:
                 self.disconnected = f"{output}: {e}".splitlines()[0]
 
-    def _watermark(self, cur_key: int) -> int:
-        """The smallest tag key at which a local flow can still step (outputs are
-        later, so every tag up to it is final); ``cur_key``: a tag still running."""
-        nxt = self.heap[0][0] if self.heap else INF
-        wm = min(nxt, cur_key, self._events_bound())
-        return wm - 1 if self.arrival else wm  # arrival: outputs at their step's tag
+    def _out_bound(self, rt: FlowRT, key: int) -> int:
+        """The smallest tag key an output of ``rt``'s step at ``key`` can have
+        (docs/design.md §3.3): ``(t + L, 0)`` for a latency L > 0, else a microstep
+        later (``"asap"``: at least that), its own tag under ``semantics="arrival"``."""
+        if self.arrival:
+            return key
+        lat = rt.latency_ns
+        if lat:
+            return ((key >> MICRO_BITS) + lat) << MICRO_BITS
+        return key + 1
+
+    def _watermark(self) -> int:
+        """The tag key up to which this node's outputs are final: one below the
+        smallest output tag any of its steps still to come can have — the rest of
+        the current tag, the scheduled ticks and events, and the trigger flows a
+        remote event could still start. With a latency L > 0 that is up to L ahead
+        of the step itself (its consumers need not wait while it computes)."""
+        b = INF
+        for rt in self.remaining:
+            b = min(b, self._out_bound(rt, self.cur_key))
+        for key, prio, _, payload in self.heap:
+            for rt in payload[4] if prio else self.subs.get(payload, ()):
+                b = min(b, self._out_bound(rt, key))
+        if self.remote_triggered:
+            e = self._events_bound()
+            if e < INF:
+                b = min(b, *(self._out_bound(rt, e) for rt in self.remote_triggered))
+        return INF if b >= INF else b - 1
 
     def _announce(self, force: bool = False) -> None:
         """Send this node's watermark on ``wm`` if it moved."""
-        wm = self._watermark(self.cur_key)
+        wm = self._watermark()
         if wm > self.announced or force:
             self.announced = wm
             self._send_wm(wm)
@@ -671,12 +703,13 @@ class NodeRun:
                 builtin_event(self.engine.supervisor, key, payload)
                 due.extend(rt for rt in self.subs.get(payload, ()) if rt not in due)
         due.sort(key=lambda rt: rt.index)
-        for n, rt in enumerate(due, 1):
-            self._step(rt, key, t_ns, deadline, n == len(due))
+        self.remaining = list(due)
+        for rt in due:
+            self._step(rt, key, t_ns, deadline)
         self.cur_key = INF
         self._announce()
 
-    def _step(self, rt: FlowRT, key: int, t_ns: int, deadline: int, last: bool) -> None:
+    def _step(self, rt: FlowRT, key: int, t_ns: int, deadline: int) -> None:
         late: list[str] = []
         if not self.arrival:
             end = deadline + self.max_wait_ns[rt.index]
@@ -704,7 +737,8 @@ class NodeRun:
             done = eng.run_step(rt, key, t_ns, frozenset(late))
             if done is not None:
                 eng.finish(*done)
-        self._send_outputs(self._watermark(INF if last else key))
+        self.remaining.remove(rt)
+        self._send_outputs(self._watermark())
         self._log_new()
 
 

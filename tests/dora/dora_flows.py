@@ -115,3 +115,26 @@ def build_frames(n: int = 32768) -> Pipeline:
     with Pipeline("DoraFrames") as pipe:
         src.then(dst, sync=Latest())
     return pipe
+
+
+class SlowPlanner(Source):
+    """Takes 0.15 s of wall time per step (a model call) within its 0.3 s latency."""
+
+    def step(self, inp: Any) -> float:
+        import time
+
+        time.sleep(0.15)  # changes no value: only when the output is ready
+        return float(self.tick)
+
+
+class Follower(Flow):
+    def step(self, inp: Any) -> float:
+        return -1.0 if inp.slow_planner is None else inp.slow_planner
+
+
+def build_let() -> Pipeline:
+    planner = SlowPlanner(name="slow_planner") @ Rate(hz=2, latency=0.3)
+    follower = Follower(name="follower") @ Rate(hz=50)
+    with Pipeline("DoraLET") as pipe:
+        planner.then(follower, sync=Latest())
+    return pipe

@@ -179,7 +179,23 @@ def modes_run(out: str) -> dict[str, Any]:
     }
 
 
+def let_run(out: str) -> dict[str, Any]:
+    """A planner with latency 0.3 s that computes 0.15 s, a 50 Hz follower with the
+    default max_wait (10 ms): the follower never waits for the planner's step."""
+    log = os.path.join(out, "let.mcap")
+    res = flows.build_let().run(backend="dora", until=2.0, log=log)
+    sim = flows.build_let().run(until=2.0)
+    return {
+        "same": _trace(res) == _trace(sim),
+        "diff": _first_diff(_trace(res), _trace(sim)),
+        "late": sum(1 for r in res.steps() if r.late),
+        "steps": {n: c["steps"] for n, c in res.counts.items()},
+        "divergences": len(replay(log, flows.build_let()).divergences),
+    }
+
+
 SCENARIOS = {
+    "let": let_run,
     "modes": modes_run,
     "frames": frames_run,
     "two_canonical": two_canonical,

@@ -165,3 +165,11 @@ def test_a_received_array_leaves_shared_memory_once_a_newer_one_arrived() -> Non
     assert np.array_equal(s.values[0], backing[:1024])
     assert s.values[1].base is backing  # the newest stays zero-copy
     assert s.values[2].base is None
+
+
+def test_a_step_within_its_latency_holds_up_no_consumer(tmp_path) -> None:
+    r = scenario("let", str(tmp_path))
+    assert r["steps"] == {"slow_planner": 4, "follower": 100}
+    assert r["late"] == 0  # the planner's watermark ran 0.3 s ahead of its step
+    assert r["same"], r["diff"]
+    assert r["divergences"] == 0
