@@ -315,7 +315,7 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
     }
     lines = [
         f"# dora dataflow of pipeline {ir.name!r}, written by Retriever (docs/dora.md).",
-        "# Node programs: python -m retriever._dora_node RUNDIR NODE",
+        "# Node programs: python -m retriever._dora_node (RETRIEVER_DORA_RUNDIR, _NODE)",
         "nodes:",
     ]
     names = sorted(wired["nodes"])
@@ -326,9 +326,10 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
             lines.append("    deploy:")
             lines.append(f"      machine: {json.dumps(d['machine'])}")
         lines.append(f"    path: {json.dumps(sys.executable)}")
-        lines.append(f"    args: {json.dumps(f'-m retriever._dora_node {rundir} {name}')}")
+        lines.append('    args: "-m retriever._dora_node"')
         lines.append("    env:")
-        for k, v in env.items():
+        # The run directory and the node name by environment: a path may hold spaces.
+        for k, v in {**env, "RETRIEVER_DORA_RUNDIR": rundir, "RETRIEVER_DORA_NODE": name}.items():
             lines.append(f"      {k}: {json.dumps(v)}")
         outputs = [*d["outputs"], "wm", "ev", "fault", "t0", "nack"]
         lines.append(f"    outputs: [{', '.join(outputs)}]")

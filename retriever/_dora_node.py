@@ -1,4 +1,5 @@
-"""The program of one dora node of a ``dora`` run: ``python -m retriever._dora_node RUNDIR NODE``.
+"""The program of one dora node of a ``dora`` run: ``python -m retriever._dora_node [RUNDIR NODE]``
+(dora starts it with both in ``RETRIEVER_DORA_RUNDIR`` and ``RETRIEVER_DORA_NODE``).
 
 It rebuilds the whole program from the run's IR (class paths and recorded arguments,
 as replay does: never unpickling), builds the step engine over it, and schedules only
@@ -744,7 +745,12 @@ class NodeRun:
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
-    if len(args) != 2:
+    if not args:  # as dora starts it: the run directory and node name by environment
+        args = [
+            os.environ.get("RETRIEVER_DORA_RUNDIR", ""),
+            os.environ.get("RETRIEVER_DORA_NODE", ""),
+        ]
+    if len(args) != 2 or not all(args):
         sys.stderr.write("usage: python -m retriever._dora_node RUNDIR NODE\n")
         return 2
     rundir, name = args
