@@ -45,6 +45,7 @@ from ._records import MICRO_BITS, Fault, R, tag_key
 __all__ = ["NodeRun", "main"]
 
 INF = 1 << 62
+FAULTS = "!faults"  # the faults' entry in a watermark's message counts
 DEFAULT_MAX_WAIT_NS = 50_000_000
 _POLL_S = 0.005
 RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
@@ -164,6 +165,8 @@ class NodeRun:
         self.timed_out: dict[str, int] = {}  # node -> first missed wait (monotonic ns)
         self.lost: set[str] = set()
         self.n_ev_sent = 0
+        self.n_fault_sent = 0
+        self.got_faults: dict[str, int] = {}
         self.events_to: dict[str, list[str]] = me["events_to"]
         self.subs = {ev: [rt for rt in rts if rt.name in local] for ev, rts in eng.subs.items()}
         self.announced = -2
@@ -236,6 +239,7 @@ class NodeRun:
             self._out("ev", self.pa.array([key], type=self.pa.int64()), {"n": name})
 
     def _send_fault(self, fault: Fault) -> None:
+        self.n_fault_sent += 1
         self._out(
             "fault", self.pa.array([0], type=self.pa.int64()), {"f": json.dumps(fault.to_dict())}
         )
@@ -250,7 +254,7 @@ class NodeRun:
             return
         md_wm: dict[str, Any] = {}
         if promise is not None:
-            counts = [self.n_ev_sent, *(len(stream) for stream, _ in self.out)]
+            counts = [self.n_ev_sent, self.n_fault_sent, *(len(stream) for stream, _ in self.out)]
             md_wm = {"w": promise, "wc": counts}
         for stream, i in new:
             n = len(stream)
@@ -363,7 +367,7 @@ class NodeRun:
             self._send_wm(wm)
 
     def _send_wm(self, wm: int) -> None:
-        counts = [self.n_ev_sent, *(self.sent[i] for _, i in self.out)]
+        counts = [self.n_ev_sent, self.n_fault_sent, *(self.sent[i] for _, i in self.out)]
         self._out("wm", self.pa.array([wm, *counts], type=self.pa.int64()))
 
     def _events_bound(self) -> int:
@@ -388,6 +392,8 @@ class NodeRun:
         for wm, n_ev, counts, _ in pend:
             if wm <= best or (n_got_ev is not None and n_got_ev < n_ev):
                 continue
+            if self.got_faults.get(p, 0) < counts[FAULTS]:
+                continue  # a fault it latched before this watermark: take it first
             if any(self.got[i] < counts[i] for i in outs if i in self.got):
                 continue
             best = wm
@@ -445,7 +451,12 @@ class NodeRun:
                 vals = ev["value"].to_pylist()
                 outs = self.outputs_of[p]
                 self.wm_pending[p].append(
-                    (vals[0], vals[1], dict(zip(outs, vals[2:], strict=True)), monotonic_ns())
+                    (
+                        vals[0],
+                        vals[1],
+                        dict(zip([FAULTS, *outs], vals[2:], strict=True)),
+                        monotonic_ns(),
+                    )
                 )
                 self._apply_wm(p)
             elif iid.startswith("e_"):
@@ -461,9 +472,13 @@ class NodeRun:
             elif iid.startswith("f_") and "ready" in md:
                 self.ready.add(md["ready"])
             elif iid.startswith("f_"):
+                p = iid[2:]
+                self.got_faults[p] = self.got_faults.get(p, 0) + 1
                 f = Fault.from_dict(json.loads(md["f"]))
                 # Latched in another node: safe actions here, recorded where raised.
                 self.engine.supervisor.mirror(f, tag_key(*f.tag) + 1)
+                if p in self.wm_pending:
+                    self._apply_wm(p)
         elif kind == "INPUT_CLOSED":
             iid = ev["id"]
             if iid.startswith("w_"):
@@ -494,7 +509,12 @@ class NodeRun:
             counts = md["wc"]
             outs = self.outputs_of[p]
             self.wm_pending[p].append(
-                (int(md["w"]), counts[0], dict(zip(outs, counts[1:], strict=True)), monotonic_ns())
+                (
+                    int(md["w"]),
+                    counts[0],
+                    dict(zip([FAULTS, *outs], counts[1:], strict=True)),
+                    monotonic_ns(),
+                )
             )
         self._apply_wm(p)
 
