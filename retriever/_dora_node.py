@@ -125,11 +125,6 @@ class NodeRun:
         by_id = {i: s for s, i in sid.items()}
         self.out: list[tuple[Any, str]] = [(eng.streams[by_id[i]], i) for i in me["outputs"]]
         self.sent = {i: 0 for _, i in self.out}
-        # Who receives what: per output its consumer nodes; the nodes waiting on our wm.
-        self.consumers_of = {
-            i: {n for n, d in wired["nodes"].items() if i in d["inputs"]} for _, i in self.out
-        }
-        self.wm_receivers = {n for n, d in wired["nodes"].items() if name in d["wm_from"]}
         self.n_logged = 0
         self.n_drops = 0
         self.out_by_id = {i: stream for stream, i in self.out}
