@@ -804,6 +804,7 @@ class DoraCluster:
         self.dora = _dora_cli()
         self.addrs, self.machines = addrs, machines
         self.env = dict(os.environ, HOME=home)
+        self.home = home
         os.makedirs(home, exist_ok=True)
         self.out = open(os.path.join(home, "cluster.log"), "ab")  # noqa: SIM115 - close()
         self.procs: list[subprocess.Popen[bytes]] = []
@@ -849,7 +850,12 @@ class DoraCluster:
 
     def _start(self, argv: list[str]) -> subprocess.Popen[bytes]:
         p = subprocess.Popen(
-            argv, env=self.env, stdout=self.out, stderr=subprocess.STDOUT, start_new_session=True
+            argv,
+            cwd=self.home,  # daemons keep their nodes' working directories under it
+            env=self.env,
+            stdout=self.out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
         )
         self.procs.append(p)
         return p
