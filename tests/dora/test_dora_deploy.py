@@ -83,3 +83,9 @@ def test_a_machine_makes_the_run_distributed_and_the_dataflow_says_where() -> No
     )
     # The camera's frames go to the other nodes that read them.
     assert wired["nodes"]["robot"]["outputs"] == [wired["streams"]["camera_source.out"]]
+
+
+def test_the_two_machine_example_names_both_machines() -> None:
+    dep = load_deployment(f"{ROOT}/deploy/dora/two_machines.toml", _ir())
+    assert {n.name: n.machine for n in dep.nodes} == {"gpu": "gpu-host", "robot": "robot-pc"}
+    assert dep.coordinator == "10.0.0.1" and dep.network == "host" and dep.distributed
