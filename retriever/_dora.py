@@ -33,14 +33,14 @@ import sys
 import tempfile
 import threading
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from ._engine import Engine, validate_events
 from ._errors import ConfigError, RetrieverError
 from ._ir import GraphIR
 from ._optional import require
-from ._osclock import monotonic_ns, wall_ns
+from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
 from ._pipeline import BUILTIN_EVENTS, Pipeline
 from ._result import RunResult
 from ._time import Clock
@@ -48,6 +48,7 @@ from ._time import Clock
 __all__ = [
     "DEPLOY_ENV",
     "Deployment",
+    "DoraCluster",
     "DoraNodeError",
     "NodeSpec",
     "dataflow_yaml",
@@ -91,7 +92,11 @@ class Deployment:
       ``dora run`` (a private coordinator-less daemon);
     - ``start_delay``: seconds from launch to the common start time t = 0;
     - ``network``: ``"private"`` (refuse the host network namespace) or ``"host"``;
-    - ``grace``: seconds past ``until`` the launcher waits before stopping the dataflow.
+    - ``grace``: seconds past ``until`` the launcher waits before stopping the dataflow;
+    - ``lost_after``: seconds a producer may stay behind a consumer's deadlines before
+      the consumer stops waiting for it (until it catches up);
+    - ``shm_pool_mb``: each node's dora shared-memory pool (dora's default, 8 MB,
+      cannot carry a message larger than itself; 160 MB carries 64 MB arrays).
     """
 
     nodes: tuple[NodeSpec, ...]
@@ -101,7 +106,7 @@ class Deployment:
     network: str = "private"
     grace: float = 15.0
     lost_after: float = 0.5
-    extra: dict[str, Any] = field(default_factory=dict)
+    shm_pool_mb: int = 160
 
     @property
     def distributed(self) -> bool:
@@ -135,6 +140,7 @@ def load_deployment(
             raise ConfigError(f"dora deployment {where}: no [dora] table")
         table = dict(doc["dora"])
     known = {
+        "shm_pool_mb",
         "nodes",
         "coordinator",
         "coordinator_port",
@@ -209,6 +215,9 @@ def load_deployment(
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ConfigError(f"dora deployment {where}: {key} must be seconds >= 0, got {v!r}")
         num[key] = float(v)
+    shm = table.get("shm_pool_mb", 160)
+    if isinstance(shm, bool) or not isinstance(shm, int) or not 1 <= shm <= 65536:
+        raise ConfigError(f"dora deployment {where}: shm_pool_mb must be an integer of MB >= 1")
     coordinator = table.get("coordinator")
     if coordinator is not None and not isinstance(coordinator, str):
         raise ConfigError(f"dora deployment {where}: coordinator must be an address string")
@@ -225,6 +234,7 @@ def load_deployment(
         network=network,
         grace=num["grace"],
         lost_after=num["lost_after"],
+        shm_pool_mb=shm,
     )
 
 
@@ -301,10 +311,11 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
         "PYTHONPATH": os.pathsep.join(p for p in sys.path if p),
         "PYTHONUNBUFFERED": "1",
         "RETRIEVER_DORA_CWD": os.getcwd(),
+        "DORA_NODE_SHM_POOL_SIZE": str(dep.shm_pool_mb << 20),
     }
     lines = [
         f"# dora dataflow of pipeline {ir.name!r}, written by Retriever (docs/dora.md).",
-        "# Node programs: python -m retriever._dora_node RUNDIR NODE",
+        "# Node programs: python -m retriever._dora_node (RETRIEVER_DORA_RUNDIR, _NODE)",
         "nodes:",
     ]
     names = sorted(wired["nodes"])
@@ -315,29 +326,37 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
             lines.append("    deploy:")
             lines.append(f"      machine: {json.dumps(d['machine'])}")
         lines.append(f"    path: {json.dumps(sys.executable)}")
-        lines.append(f"    args: {json.dumps(f'-m retriever._dora_node {rundir} {name}')}")
+        lines.append('    args: "-m retriever._dora_node"')
         lines.append("    env:")
-        for k, v in env.items():
+        # The run directory and the node name by environment: a path may hold spaces.
+        for k, v in {**env, "RETRIEVER_DORA_RUNDIR": rundir, "RETRIEVER_DORA_NODE": name}.items():
             lines.append(f"      {k}: {json.dumps(v)}")
-        outputs = [*d["outputs"], "wm", "ev", "fault", "t0"]
+        outputs = [*d["outputs"], "wm", "ev", "fault", "t0", "nack"]
         lines.append(f"    outputs: [{', '.join(outputs)}]")
-        inputs: list[tuple[str, str]] = []
+        inputs: list[tuple[str, str, bool]] = []  # (id, source, lossless control input)
         for s in d["inputs"]:
-            inputs.append((s, f"{_producer_node(s, sid, node_of)}/{s}"))
+            inputs.append((s, f"{_producer_node(s, sid, node_of)}/{s}", False))
         for p in d["wm_from"]:
-            inputs.append((f"w_{p}", f"{p}/wm"))
+            inputs.append((f"w_{p}", f"{p}/wm", True))
         for p in d["events_from"]:
-            inputs.append((f"e_{p}", f"{p}/ev"))
+            inputs.append((f"e_{p}", f"{p}/ev", True))
         for p in names:
             if p != name:
-                inputs.append((f"f_{p}", f"{p}/fault"))
+                inputs.append((f"f_{p}", f"{p}/fault", True))
+        for c in names:  # consumers of this node's streams ask it to resend lost ones
+            if c != name and set(wired["nodes"][c]["inputs"]) & set(d["outputs"]):
+                inputs.append((f"n_{c}", f"{c}/nack", True))
         if name != names[0]:  # the first node announces the common start time
-            inputs.append(("t0", f"{names[0]}/t0"))
+            inputs.append(("t0", f"{names[0]}/t0", True))
         if inputs:
             lines.append("    inputs:")
-            for k, v in inputs:
-                # Never drop: a stream's IDs are positions, a lost message a lost ID.
-                lines.append(f"      {k}: {{source: {v}, queue_size: {QUEUE_SIZE}}}")
+            for k, v, control in inputs:
+                # Data takes dora's direct zenoh path (shared memory for large arrays),
+                # which can drop under load: a consumer asks for what is missing (nack).
+                # Control messages take the daemon path, which does not drop
+                # ("backpressure"); they are small.
+                policy = ", queue_policy: backpressure" if control else ""
+                lines.append(f"      {k}: {{source: {v}, queue_size: {QUEUE_SIZE}{policy}}}")
     return "\n".join(lines) + "\n"
 
 
@@ -418,6 +437,7 @@ def merge_parts(
 
     info: dict[str, Any] = {}
     seen_faults: set[tuple[Any, ...]] = set()
+    seen_msgs: set[tuple[str, int]] = set()
     opts = dict(options or {})
     with LogWriter(out_path, ir_json=ir.to_json(), metadata=metadata, **opts) as w:
         for part in parts:
@@ -429,8 +449,11 @@ def merge_parts(
                 continue
             try:
                 n_msgs = n_steps = 0
-                for m in r.messages():
-                    w.message(m, m.wall_ns, full=m.logged)
+                for m, data in r.encoded_messages():
+                    if (m.stream, m.seq) in seen_msgs:
+                        continue  # a dead node's message, also logged by a consumer
+                    seen_msgs.add((m.stream, m.seq))
+                    w.message(m, m.wall_ns, full=m.logged, encoded=data)
                     n_msgs += 1
                 for s in r.steps():
                     w.step(s)
@@ -480,10 +503,19 @@ def _result_from_log(path: str, ir: GraphIR, seed: int, semantics: str, until: f
 
 
 class _Launch:
-    """The dora process of one run, its bounded wait and the signal forwarding."""
+    """The dora process of one run, its bounded wait and the signal forwarding.
+    ``stop_cmd``: how to stop the dataflow on a coordinator (distributed runs)."""
 
-    def __init__(self, cmd: list[str], cwd: str, env: dict[str, str], out_path: str) -> None:
+    def __init__(
+        self,
+        cmd: list[str],
+        cwd: str,
+        env: dict[str, str],
+        out_path: str,
+        stop_cmd: list[str] | None = None,
+    ) -> None:
         self.out = open(out_path, "ab")  # noqa: SIM115 - closed in close()
+        self.env, self.cwd, self.stop_cmd = env, cwd, stop_cmd
         self.proc = subprocess.Popen(
             cmd, cwd=cwd, env=env, stdout=self.out, stderr=subprocess.STDOUT, start_new_session=True
         )
@@ -493,6 +525,21 @@ class _Launch:
         """Ask dora to stop the dataflow (it sends every node STOP)."""
         with contextlib.suppress(ProcessLookupError):
             self.proc.send_signal(signal.SIGINT)
+        if self.stop_cmd is not None:
+            threading.Thread(target=self._stop_on_coordinator, daemon=True).start()
+
+    def _stop_on_coordinator(self) -> None:
+        assert self.stop_cmd is not None
+        with contextlib.suppress(OSError, subprocess.TimeoutExpired):
+            subprocess.run(
+                self.stop_cmd,
+                cwd=self.cwd,
+                env=self.env,
+                stdout=self.out,
+                stderr=subprocess.STDOUT,
+                timeout=20,
+                check=False,
+            )
 
     def wait(self, timeout_s: float) -> int | None:
         end = monotonic_ns() + round(timeout_s * 1e9)
@@ -571,6 +618,7 @@ def run_dora(
         if os.path.isdir(rundir):
             shutil.rmtree(rundir)
         os.makedirs(rundir)
+    failed = False
     try:
         return _launch(
             pipe,
@@ -588,8 +636,11 @@ def run_dora(
             log_options=log_options,
             max_wait=max_wait,
         )
+    except DoraNodeError:
+        failed = True  # keep the run directory: the message points into it
+        raise
     finally:
-        if own_dir:
+        if own_dir and not failed:
             shutil.rmtree(rundir, ignore_errors=True)
 
 
@@ -645,22 +696,20 @@ def _launch(
     env = dict(os.environ)
     env["HOME"] = home  # dora keeps its state under ~/.config/dora
     env.setdefault("DORA_LOG_LEVEL", "warn")
+    stop_cmd = None
     if dep.distributed:
-        cmd = [
-            dora,
-            "start",
-            yml,
-            "--attach",
+        flow_name = f"retriever-{os.getpid()}-{wall_ns() % 10**9}"
+        coord = [
             "--coordinator-addr",
             str(dep.coordinator),
             "--coordinator-port",
             str(dep.coordinator_port),
-            "--name",
-            f"retriever-{os.getpid()}",
         ]
+        cmd = [dora, "start", yml, "--attach", *coord, "--name", flow_name]
+        stop_cmd = [dora, "stop", flow_name, *coord, "--grace-duration", "3s"]
     else:
         cmd = [dora, "run", yml]
-    launch = _Launch(cmd, rundir, env, os.path.join(rundir, "dora.log"))
+    launch = _Launch(cmd, rundir, env, os.path.join(rundir, "dora.log"), stop_cmd)
     previous: dict[int, Any] = {}
     main = threading.current_thread() is threading.main_thread()
 
@@ -675,6 +724,8 @@ def _launch(
                 previous[sig] = signal.signal(sig, on_signal)
         budget = dep.start_delay + float(until) + dep.grace
         rc = launch.wait(budget)
+        if rc is None and launch.stopped_by is None:
+            launch.stopped_by = None  # the budget ran out: a node or machine is gone
         if rc is None:  # the dataflow outlived its budget: stop it, then end it
             launch.interrupt()
             rc = launch.wait(10.0)
@@ -729,3 +780,134 @@ def _launch(
     if stopped:
         res.stats["stopped_by"] = stopped
     return res
+
+
+# -- a cluster of daemons for tests and experiments -------------------------------------------
+
+
+class DoraCluster:
+    """A dora coordinator and one daemon per machine, started inside network namespaces
+    (``argv_in(i, argv)`` wraps a command for machine i, e.g. ``NetnsPair.argv``).
+    The coordinator runs on machine 0 and binds ``addrs[0]``; daemon i is
+    ``--machine-id machines[i]`` and listens for zenoh on ``addrs[i]:5456`` with
+    multicast scouting off. :meth:`close` ends every process it started."""
+
+    def __init__(
+        self,
+        argv_in: Any,
+        addrs: tuple[str, ...],
+        machines: tuple[str, ...],
+        home: str,
+        *,
+        timeout: float = 30.0,
+    ) -> None:
+        self.dora = _dora_cli()
+        self.addrs, self.machines = addrs, machines
+        self.env = dict(os.environ, HOME=home)
+        self.home = home
+        os.makedirs(home, exist_ok=True)
+        self.out = open(os.path.join(home, "cluster.log"), "ab")  # noqa: SIM115 - close()
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.daemons: list[subprocess.Popen[bytes]] = []
+        self._argv_in = argv_in
+        try:
+            self._start(
+                argv_in(
+                    0,
+                    [
+                        self.dora,
+                        "coordinator",
+                        "--interface",
+                        addrs[0],
+                        "--store",
+                        "memory",
+                        "--quiet",
+                    ],
+                )
+            )
+            for i, (addr, machine) in enumerate(zip(addrs, machines, strict=True)):
+                p = self._start(
+                    argv_in(
+                        i,
+                        [
+                            self.dora,
+                            "daemon",
+                            "--machine-id",
+                            machine,
+                            "--coordinator-addr",
+                            addrs[0],
+                            "--zenoh-no-multicast",
+                            "--zenoh-listen",
+                            f"{addr}:5456",
+                        ],
+                    )
+                )
+                self.daemons.append(p)
+            self._wait_ready(timeout)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, argv: list[str]) -> subprocess.Popen[bytes]:
+        p = subprocess.Popen(
+            argv,
+            cwd=self.home,  # daemons keep their nodes' working directories under it
+            env=self.env,
+            stdout=self.out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        self.procs.append(p)
+        return p
+
+    def _wait_ready(self, timeout: float) -> None:
+        end = monotonic_ns() + round(timeout * 1e9)
+        status = ""
+        while monotonic_ns() < end:
+            out = subprocess.run(
+                self._argv_in(
+                    0, [self.dora, "cluster", "status", "--coordinator-addr", self.addrs[0]]
+                ),
+                env=self.env,
+                capture_output=True,
+                text=True,
+                timeout=20,
+                check=False,
+            )
+            status = out.stdout
+            lines = status.splitlines()
+            if all(any(ln.startswith(f"{m}-") for ln in lines) for m in self.machines):
+                return
+            for p in self.procs:
+                if p.poll() is not None:
+                    raise ConfigError(f"dora cluster: {p.args!r} exited with {p.returncode}")
+            sleep_until_ns(monotonic_ns() + 200_000_000)
+        raise ConfigError(f"dora cluster: daemons not registered in {timeout} s: {status!r}")
+
+    def kill_daemon(self, i: int) -> None:
+        """SIGKILL machine i's daemon (its machine "disappears")."""
+        p = self.daemons[i]
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=10)
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGTERM)
+        for p in reversed(self.procs):
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=5)
+        self.procs.clear()
+        self.out.close()
+
+    def __enter__(self) -> DoraCluster:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

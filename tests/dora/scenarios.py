@@ -18,6 +18,7 @@ from retriever._program import load_module
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
 canonical = load_module(os.path.join(ROOT, "deploy/agents/canonical.py"))
+flows = load_module(os.path.join(HERE, "dora_flows.py"))
 
 
 def _trace(res: Any) -> list[Any]:
@@ -57,7 +58,153 @@ def _run_dora(pipe: Any, log: str, deploy: str, **kw: Any) -> Any:
     return pipe.run(backend="dora", log=log, max_wait=1.0, **kw)
 
 
-SCENARIOS = {"canonical": canonical_run}
+def _marks(path: str) -> list[dict[str, Any]]:
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _safety(out: str, until: float, **kw: Any) -> dict[str, Any]:
+    marker = os.path.join(out, "arm.marks")
+    log = os.path.join(out, "safety.mcap")
+    res = flows.build(marker, **kw).run(backend="dora", until=until, log=log, max_wait=1.0)
+    # The sim reference runs in this process: without the crash.
+    ref = {k: v for k, v in kw.items() if k != "die_at"}
+    sim = flows.build(os.path.join(out, "sim.marks"), **ref).run(until=until)
+    arm = list(res.steps("arm"))
+    from retriever.log import open as open_log
+
+    with open_log(log) as r:
+        logged_faults = [f.to_dict() for f in r.faults()]
+        logged_steps = r.step_count()
+    return {
+        "faults": [f.to_dict() for f in res.faults],
+        "logged_faults": logged_faults,
+        "logged_steps": logged_steps,
+        "sim_faults": [f.to_dict() for f in sim.faults],
+        "marks": _marks(marker),
+        "arm_skips": [[r.tag[0], r.skipped] for r in arm if r.skipped],
+        "arm_steps": len(arm),
+        "arm_late": sum(1 for r in arm if r.late),
+        "counter_steps": len(list(res.steps("counter"))),
+        "nodes": res.stats["nodes"],
+        "same": _trace(res) == _trace(sim),
+        "diff": _first_diff(_trace(res), _trace(sim)),
+        "divergences": len(replay(log, flows.build(marker, **kw)).divergences),
+    }
+
+
+def fault_run(out: str) -> dict[str, Any]:
+    return _safety(out, 2.0, fault_at=1.0)
+
+
+def death_run(out: str) -> dict[str, Any]:
+    return _safety(out, 2.5, die_at=1.0)
+
+
+def realtime_run(out: str) -> dict[str, Any]:
+    return _safety(out, 2.0, realtime=True, arm_hz=200, staleness=None)
+
+
+def _deploy(out: str, coordinator: str, nodes: list[tuple[str, list[str], str]]) -> str:
+    path = os.path.join(out, "deploy.toml")
+    with open(path, "w") as f:
+        f.write(f"[dora]\ncoordinator = {json.dumps(coordinator)}\ngrace = 8.0\n")
+        for name, group, machine in nodes:
+            f.write(f"\n[[dora.nodes]]\nname = {json.dumps(name)}\n")
+            f.write(f"flows = {json.dumps(group)}\nmachine = {json.dumps(machine)}\n")
+    return path
+
+
+def two_canonical(out: str, coordinator: str) -> dict[str, Any]:
+    """The canonical agent on two machines: the robot PC runs the camera and the
+    controller, the GPU host the rest."""
+    deploy = _deploy(out, coordinator, [
+        ("robot", ["camera_source", "controller_flow"], "robot"),
+        ("gpu", ["belief_memory_flow", "vlm_plan_flow", "exec_monitor_flow", "teleop_flow",
+                 "vla_skill_flow"], "gpu"),
+    ])  # fmt: skip
+    return canonical_run(out, "3", deploy)
+
+
+def two_kill(out: str, coordinator: str) -> dict[str, Any]:
+    """The sensor on the second machine, the arm here; the test kills the second
+    machine's daemon mid-run."""
+    os.environ["RETRIEVER_DORA_DEPLOY"] = _deploy(out, coordinator, [
+        ("sensor", ["counter"], "gpu"), ("control", ["arm"], "robot"),
+    ])  # fmt: skip
+    return _safety(out, 4.0)
+
+
+FRAME = 32768  # float64 values: 256 KB, on dora's shared-memory path
+
+
+def frames_run(out: str) -> dict[str, Any]:
+    """256 KB arrays at 20 Hz, zero-copy through dora's shared memory."""
+    log = os.path.join(out, "frames.mcap")
+    res = flows.build_frames(FRAME).run(backend="dora", until=2.0, log=log, max_wait=1.0)
+    sim = flows.build_frames(FRAME).run(until=2.0)
+    return {
+        "same": _trace(res) == _trace(sim),
+        "diff": _first_diff(_trace(res), _trace(sim)),
+        "steps": len(_trace(res)),
+        "late": sum(1 for r in res.steps() if r.late),
+        "nodes": {n: s["ended"] for n, s in res.stats["nodes"].items()},
+        "divergences": len(replay(log, flows.build_frames(FRAME)).divergences),
+    }
+
+
+def modes_run(out: str) -> dict[str, Any]:
+    """semantics="arrival" runs; a step that raises ends the run with DoraNodeError;
+    with on_error="fault" it is a fault that stops the arm in the other node."""
+    from retriever._dora import DoraNodeError
+
+    marker = os.path.join(out, "arm.marks")
+    arr = flows.build(marker, staleness=None).run(
+        backend="dora", until=1.0, semantics="arrival", log=os.path.join(out, "arrival.mcap")
+    )
+    try:
+        flows.build(marker, raise_at=0.5).run(backend="dora", until=1.0)
+        raised = None
+    except DoraNodeError as e:
+        raised = str(e)
+    faulted = flows.build(marker, raise_at=0.5).run(backend="dora", until=1.0, on_error="fault")
+    return {
+        "arrival_semantics": arr.semantics,
+        "arrival_steps": {n: c["steps"] for n, c in arr.counts.items()},
+        "raised": raised,
+        "fault_faults": [f.to_dict() for f in faulted.faults],
+        "fault_arm_skips": [r.skipped for r in faulted.steps("arm") if r.tag[0] > 510_000_000],
+    }
+
+
+def let_run(out: str) -> dict[str, Any]:
+    """A planner with latency 0.3 s that computes 0.15 s, a 50 Hz follower with the
+    default max_wait (10 ms): the follower never waits for the planner's step."""
+    log = os.path.join(out, "let.mcap")
+    res = flows.build_let().run(backend="dora", until=2.0, log=log)
+    sim = flows.build_let().run(until=2.0)
+    return {
+        "same": _trace(res) == _trace(sim),
+        "diff": _first_diff(_trace(res), _trace(sim)),
+        "late": sum(1 for r in res.steps() if r.late),
+        "steps": {n: c["steps"] for n, c in res.counts.items()},
+        "divergences": len(replay(log, flows.build_let()).divergences),
+    }
+
+
+SCENARIOS = {
+    "let": let_run,
+    "modes": modes_run,
+    "frames": frames_run,
+    "two_canonical": two_canonical,
+    "two_kill": two_kill,
+    "canonical": canonical_run,
+    "fault": fault_run,
+    "death": death_run,
+    "realtime": realtime_run,
+}
 
 if __name__ == "__main__":
     name, outdir, *rest = sys.argv[1:]

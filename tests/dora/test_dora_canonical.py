@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 from .conftest import ROOT, env, run_private, scenario
 
@@ -38,6 +39,13 @@ def test_canonical_on_dora_one_node_per_flow_gives_the_sim_trace(tmp_path) -> No
     assert info.returncode == 0, info.stderr
     assert "backend dora" in info.stdout
     assert "controller_flow     200 Hz                600" in info.stdout
+    png = tmp_path / "timeline.png"
+    tl = subprocess.run(
+        [sys.executable, "-m", "retriever._cli", "log", "timeline", r["log"], "-o", str(png)],
+        capture_output=True, text=True, env=env(), cwd=ROOT, timeout=120, check=False,
+    )  # fmt: skip
+    assert tl.returncode == 0, tl.stderr
+    assert "7 lanes, 729 steps" in tl.stdout and png.stat().st_size > 10_000
 
 
 def test_retriever_run_backend_dora_with_grouped_nodes(tmp_path) -> None:
@@ -113,3 +121,55 @@ def test_default_routes_are_what_counts_as_off_the_machine(tmp_path) -> None:
     assert not routes_off_machine(str(veth), str(lo6))
     assert routes_off_machine(str(veth), str(eth6))
     assert not routes_off_machine(str(veth), str(tmp_path / "absent"))
+
+
+def test_the_docs_example_runs_as_written(tmp_path) -> None:
+    import re
+
+    text = (Path(ROOT) / "docs" / "dora.md").read_text()
+    program = re.findall(r"^```python\n(.*?)^```$", text, re.S | re.M)[0]
+    (tmp_path / "agent.py").write_text(program)
+    e = env()
+    e.pop("PYTHONPATH", None)  # the installed package, as a reader has it
+    done = run_private([sys.executable, "agent.py"], cwd=str(tmp_path), env=e)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stdout.splitlines()
+    assert lines[0] == "field: 300 steps in 2 s (backend=dora, seed=0)"
+    assert (tmp_path / "field.mcap").exists()
+
+
+def test_arrays_travel_through_shared_memory_with_the_sim_trace(tmp_path) -> None:
+    r = scenario("frames", str(tmp_path))
+    assert r["nodes"] == {"frames": "until", "frame_sum": "until"}
+    assert r["steps"] == 80 and r["late"] == 0
+    assert r["same"], r["diff"]
+    assert r["divergences"] == 0
+
+
+def test_a_received_array_leaves_shared_memory_once_a_newer_one_arrived() -> None:
+    import numpy as np
+
+    from retriever._dora_node import NodeRun
+    from retriever._edges import Stream
+
+    backing = np.arange(2048, dtype=np.float64)  # stands in for a dora buffer
+    s = Stream("cam.out")
+    for k in range(2):
+        view = backing[k * 1024 : (k + 1) * 1024]
+        view.flags.writeable = False
+        s.append(k, k, view)
+    s.append(2, 2, np.zeros(4))  # small: never on the shared-memory path
+    NodeRun._release(s, 0)
+    NodeRun._release(s, 2)
+    assert s.values[0].flags.owndata and not s.values[0].flags.writeable
+    assert np.array_equal(s.values[0], backing[:1024])
+    assert s.values[1].base is backing  # the newest stays zero-copy
+    assert s.values[2].base is None
+
+
+def test_a_step_within_its_latency_holds_up_no_consumer(tmp_path) -> None:
+    r = scenario("let", str(tmp_path))
+    assert r["steps"] == {"slow_planner": 4, "follower": 100}
+    assert r["late"] == 0  # the planner's watermark ran 0.3 s ahead of its step
+    assert r["same"], r["diff"]
+    assert r["divergences"] == 0
