@@ -72,7 +72,7 @@ def _all() -> dict[str, str]:
 
 #: Run options a backend may leave out of its entry point, each with the value that
 #: asks for nothing (``keep="all"``: every record, what a backend without it does).
-OPTIONAL: dict[str, Any] = {"keep": "all", "viewer": None}
+OPTIONAL: dict[str, Any] = {"keep": "all", "viewer": None, "deploy": None}
 
 
 def takes(runner: Backend, option: str) -> bool:

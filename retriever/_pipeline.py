@@ -188,6 +188,7 @@ class Pipeline:
         clock: Clock | None = None,
         keep: str = "all",
         viewer: Any = None,
+        deploy: Any = None,
     ) -> RunResult:
         """Run the program until logical time ``until`` (s, half-open: every tick with
         time < until runs). See docs/design.md §5 for the backends.
@@ -202,13 +203,14 @@ class Pipeline:
         ``keep``: the records a run keeps in memory — ``"all"`` (default), ``"none"`` or
         ``"last:N"``; with a log the others are read back from it (docs/design.md §7,
         :class:`~retriever.RunResult`). ``viewer`` (live only): a
-        :class:`retriever.log.LiveViewer` serving the run to Foxglove (docs/foxglove.md)."""
+        :class:`retriever.log.LiveViewer` serving the run to Foxglove (docs/foxglove.md).
+        ``deploy`` (dora only): the deployment, a TOML path or a dict (docs/dora.md)."""
         from ._backends import get_backend, optional_options
         from ._result import parse_keep
 
         parse_keep(keep)
         runner = get_backend(backend)
-        extra = optional_options(runner, backend, keep=keep, viewer=viewer)
+        extra = optional_options(runner, backend, keep=keep, viewer=viewer, deploy=deploy)
         ir = self.compile()
         if log is not None:  # replay finds program files relative to the log, too
             ir = ir.with_log_dir(os.path.dirname(os.path.abspath(log)))

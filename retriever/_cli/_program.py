@@ -8,7 +8,6 @@ of a function returning one).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from typing import Any, NoReturn, TextIO
 
@@ -67,10 +66,6 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     args.doing = f"while loading the program {args.program}"
     pipe = load_program(args.program)
     args.doing = f"while running {args.program}"
-    if args.deploy is not None:  # the dora backend reads its deployment from here
-        if args.backend != "dora":
-            raise ConfigError(f"run: --deploy is for --backend dora, not {args.backend!r}")
-        os.environ["RETRIEVER_DORA_DEPLOY"] = args.deploy
     viewer = None
     if args.foxglove is not None:
         from ..log._foxglove import LiveViewer
@@ -93,6 +88,7 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
             seed=args.seed,
             keep=keep,
             viewer=viewer,
+            deploy=args.deploy,
         )
     finally:
         if viewer is not None:
@@ -181,7 +177,6 @@ def _host_port(text: str) -> tuple[str, int]:
 
 
 def _keep(text: str) -> str:
-    from .._errors import ConfigError
     from .._result import parse_keep
 
     try:

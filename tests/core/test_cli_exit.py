@@ -236,6 +236,12 @@ def test_run_bad_program_and_bad_arguments_are_1(
     code, _, err = cli(capsys, "run", f"{prog}:build", "--until", "1", "--backend", "warp")
     assert code == EXIT_FAILED
     assert err == "retriever: unknown backend 'warp'; available: dora, sim, trio\n"
+    # an option of another backend is refused by name, not ignored
+    code, _, err = cli(capsys, "run", f"{prog}:build", "--until", "1", "--deploy", "d.toml")
+    assert (code, err) == (
+        EXIT_FAILED,
+        "retriever: run: the 'sim' backend takes no deploy= (given 'd.toml')\n",
+    )
     with pytest.raises(SystemExit) as exc:
         main(["run", f"{prog}:build", "--until", "-1"])
     assert exc.value.code == EXIT_FAILED
