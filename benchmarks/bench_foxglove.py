@@ -4,10 +4,10 @@
     python benchmarks/bench_foxglove.py [--seconds 20]
 
 - tap: what a published message costs the thread that publishes it when a
-  :class:`retriever.log.LiveViewer` is attached — the engine's tap encoding the value
-  (``retriever._codec.encode``, as for realtime-process taps) plus the viewer's queue
-  put — for a small dict and a 640x480x3 uint8 frame, with the viewer's thread idle
-  (stalled) and busy sending (GIL contention). The server binds 127.0.0.1.
+  :class:`retriever.log.LiveViewer` is attached — the viewer's queue put of the
+  (immutable) value; the viewer's own thread converts it — for a small dict and a
+  640x480x3 uint8 frame, with the viewer's thread idle (stalled) and busy sending
+  (GIL contention). The server binds 127.0.0.1.
 - recover: the canonical agent's sim log of ``--seconds``, cut at 90 % (a crash),
   rewritten by :func:`retriever.log.recover` (salvage scan, write, strict re-read).
 - export: the whole log through :func:`retriever.log.export_foxglove`.
@@ -29,7 +29,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from retriever._codec import encode  # noqa: E402
 from retriever.log import LiveViewer, export_foxglove, recover  # noqa: E402
 from retriever.log import open as open_log  # noqa: E402
 
@@ -55,18 +54,15 @@ def tap_cost() -> None:
         tap = _Tap(viewer, "bench.out")
         try:
             for name, value, n in values:
-                enc = put = 0.0
+                put = 0.0
                 for i in range(n):
-                    t0 = time.perf_counter()
-                    data = encode(value)
                     t1 = time.perf_counter()
-                    tap.write(i, i << 20, i, data)
+                    tap.write(i, i << 20, i, value)
                     put += time.perf_counter() - t1
-                    enc += t1 - t0
                 state = "viewer stalled" if stalled else "viewer sending"
                 print(
-                    f"tap, {state:14s} {name:17s}: encode {enc / n * 1e6:7.1f} us + "
-                    f"queue {put / n * 1e6:6.1f} us per message"
+                    f"tap, {state:14s} {name:17s}: {put / n * 1e6:6.1f} us per message in "
+                    "the publishing thread (the value is queued; the viewer encodes it)"
                 )
         finally:
             release.set()

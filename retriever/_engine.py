@@ -811,11 +811,14 @@ class Engine:
             self.writer.drop(d)
 
     def tap(self, stream: Stream, i: int) -> None:
-        rings = self.taps.get(stream.name)
-        if rings:
-            data = encode(stream.values[i])
-            for ring in rings:
-                ring.write(i, stream.keys[i], stream.ts[i], data)
+        """Hand message ``i`` of ``stream`` to its taps: ``write(i, key, t_ns, value)``
+        with the (immutable) value itself, so a tap encodes only what it needs, on
+        its own time (a realtime process's slot ring, a live viewer's queue)."""
+        taps = self.taps.get(stream.name)
+        if taps:
+            value = stream.values[i]
+            for tap in taps:
+                tap.write(i, stream.keys[i], stream.ts[i], value)
 
     def plain_step(self, rt: FlowRT) -> Callable[[int, int], None] | None:
         """The generated step function of a plain flow (:mod:`._simfast`: select and

@@ -68,7 +68,8 @@ class SlotRing:
         self.stride = _HDR.size + capacity
         self.mm = mmap.mmap(-1, SLOTS * self.stride)
 
-    def write(self, index: int, key: int, t_ns: int, payload: bytes) -> None:
+    def write(self, index: int, key: int, t_ns: int, value: Any) -> None:
+        payload = encode(value)
         if len(payload) > self.cap:
             raise ConfigError(
                 f"stream {self.name}: a {len(payload)} B message does not fit the "

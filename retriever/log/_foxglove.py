@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 
-from .._codec import decode
 from .._errors import ConfigError, LogError
 from .._optional import require
 from .._records import Fault, key_tag, tag_key
@@ -307,7 +306,7 @@ class LiveViewer:
     """A live run on the Foxglove WebSocket protocol, off the hot path.
 
     :meth:`attach` adds this viewer to the engine's ``taps`` (every published message
-    is handed to :meth:`write`, already encoded) and to the safety supervisor's
+    is handed to :meth:`write` as its immutable value, not encoded) and to the safety supervisor's
     listeners. :meth:`write` only puts the message on a bounded queue and counts it as
     ``dropped`` when the queue is full: a slow viewer loses messages, never delays a
     step, and the log is not affected. A thread of its own decodes and sends them.
@@ -339,9 +338,9 @@ class LiveViewer:
             engine.taps.setdefault(name, []).append(_Tap(self, name))
         engine.supervisor.add_listener(self.fault)
 
-    def write(self, stream: str, i: int, key: int, t_ns: int, data: bytes) -> None:
+    def write(self, stream: str, i: int, key: int, t_ns: int, value: Any) -> None:
         try:
-            self.queue.put_nowait((stream, i, key, data))
+            self.queue.put_nowait((stream, i, key, value))
         except queue.Full:
             with self._count_lock:  # several threads publish; only drops take it
                 self.dropped += 1
@@ -361,11 +360,10 @@ class LiveViewer:
                 item = self.queue.get()
                 if item is None:
                     return
-                stream, i, key, data = item
+                stream, i, key, value = item
                 if not stream:
-                    self.view.fault(data)
+                    self.view.fault(value)
                 else:
-                    value = decode(data)
                     self.view.message(stream, i, key_tag(key)[0], value)
                 self.sent += 1
         except BaseException as e:  # kept for close(), which raises it
@@ -391,7 +389,7 @@ class LiveViewer:
 
 class _Tap:
     """One stream's entry in ``Engine.taps`` (the interface realtime-process rings
-    have: ``write(i, key, t_ns, data)``)."""
+    have: ``write(i, key, t_ns, value)``)."""
 
     __slots__ = ("name", "viewer")
 
@@ -399,5 +397,5 @@ class _Tap:
         self.viewer = viewer
         self.name = name
 
-    def write(self, i: int, key: int, t_ns: int, data: bytes) -> None:
-        self.viewer.write(self.name, i, key, t_ns, data)
+    def write(self, i: int, key: int, t_ns: int, value: Any) -> None:
+        self.viewer.write(self.name, i, key, t_ns, value)

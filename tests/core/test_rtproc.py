@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from retriever import ConfigError
+from retriever._codec import decode
 from retriever._records import tag_key
 from retriever._rtproc import _SEQ, SLOTS, SlotRing
 
@@ -21,7 +22,7 @@ def test_newest_takes_the_snapshot_rule_and_reads_back_payloads() -> None:
     assert ring.newest(tag_key(35, 0)) == (3, tag_key(30, 1), 30)
     assert ring.newest(tag_key(1000, 0)) == (5, tag_key(50, 1), 50)
     assert ring.newest(tag_key(15, 0)) is None  # 0 and 1 were overwritten
-    assert ring.payload(4) == b"\x04" * 5
+    assert decode(ring.payload(4)) == b"\x04" * 5  # the ring encodes what it is given
     assert ring.payload(1) is None  # its slot holds message 5 now
 
 
@@ -34,9 +35,10 @@ def test_a_slot_being_written_is_passed_over_not_waited_for() -> None:
     assert ring.payload(3) is None
     _SEQ.pack_into(ring.mm, off, seq)  # the write completes
     assert ring.newest(tag_key(1000, 0)) == (3, tag_key(30, 1), 30)
-    assert ring.payload(3) == b"\x03" * 4
+    assert decode(ring.payload(3)) == b"\x03" * 4
 
 
 def test_a_message_larger_than_the_slot_is_refused_by_name() -> None:
+    # 63 bytes encode to 65 (msgpack's bin 8 header: 2 bytes)
     with pytest.raises(ConfigError, match=r"65 B message does not fit the 64 B .* `slot_bytes`"):
-        SlotRing("cam.out", 64).write(0, 0, 0, b"x" * 65)
+        SlotRing("cam.out", 64).write(0, 0, 0, b"x" * 63)

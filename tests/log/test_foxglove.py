@@ -262,9 +262,7 @@ def test_a_slow_viewer_drops_for_itself_and_never_blocks_the_run():
         real(*args)
 
     viewer.view.message = slow  # type: ignore[method-assign]
-    from retriever._codec import encode
-
-    data = encode({"x": 1.0})
+    data = {"x": 1.0}
     try:
         t0 = time.perf_counter()
         for i in range(2000):
