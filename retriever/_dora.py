@@ -33,6 +33,7 @@ import sys
 import tempfile
 import threading
 import tomllib
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,7 +43,7 @@ from ._ir import GraphIR
 from ._optional import require
 from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
 from ._pipeline import BUILTIN_EVENTS, Pipeline
-from ._result import RunResult
+from ._result import KEEP_DEFAULT, RunResult, parse_keep
 from ._time import Clock
 
 __all__ = [
@@ -473,15 +474,34 @@ def merge_parts(
     return info
 
 
-def _result_from_log(path: str, ir: GraphIR, seed: int, semantics: str, until: float) -> RunResult:
+def _result_from_log(
+    path: str, ir: GraphIR, seed: int, semantics: str, until: float, keep: str
+) -> RunResult:
+    """The run's result, read from its merged log; with ``keep`` other than "all",
+    counts are made in one streaming pass and only the last N records stay."""
     from .log import open as open_log_file
 
+    n = parse_keep(keep)
+    counts: dict[str, dict[str, int]] | None = None
+    streams: dict[str, list[Any]] = {}
     r = open_log_file(path)
     try:
-        records = list(r.steps())
-        streams: dict[str, list[Any]] = {f"{f.name}.{o}": [] for f in ir.flows for o in f.outputs}
-        for s in r.streams():
-            streams[s] = list(r.messages(s))
+        if n is None:
+            records = list(r.steps())
+            streams = {f"{f.name}.{o}": [] for f in ir.flows for o in f.outputs}
+            for s in r.streams():
+                streams[s] = list(r.messages(s))
+        else:
+            counts = {f.name: {"steps": 0, "skipped": 0, "late": 0, "faults": 0} for f in ir.flows}
+            tail: deque[Any] = deque(maxlen=n)
+            for rec in r.steps():
+                c = counts[rec.flow]
+                c["steps"] += 1
+                c["skipped"] += rec.skipped is not None
+                c["late"] += bool(rec.late)
+                if n:
+                    tail.append(rec)
+            records = list(tail)
         faults = sorted(r.faults(), key=lambda f: (f.tag, f.source))
         drops = r.drops()
     finally:
@@ -496,6 +516,8 @@ def _result_from_log(path: str, ir: GraphIR, seed: int, semantics: str, until: f
         streams=streams,
         faults=faults,
         drops=drops,
+        counts=counts,
+        keep=keep,
     )
 
 
@@ -574,10 +596,13 @@ def run_dora(
     max_wait: float | None = None,
     clock: Clock | None = None,
     deploy: str | os.PathLike[str] | dict[str, Any] | None = None,
+    keep: str = KEEP_DEFAULT,
 ) -> RunResult:
     """Backend entry point for ``backend="dora"`` (docs/dora.md). ``deploy``: the
     deployment (a TOML path or a dict; default: ``$RETRIEVER_DORA_DEPLOY``, else one
-    node per flow on this machine)."""
+    node per flow on this machine). ``keep``: the records the result holds in memory
+    (each node's engine streams its records to its log part; the result is read from
+    the merged log)."""
     require("dora", what="the dora backend", extra="dora", error=ConfigError)  # type: ignore[arg-type]
     if clock is not None:
         raise ConfigError(
@@ -635,6 +660,7 @@ def run_dora(
             on_error=on_error,
             log_options=log_options,
             max_wait=max_wait,
+            keep=keep,
         )
     except DoraNodeError:
         failed = True  # keep the run directory: the message points into it
@@ -664,6 +690,7 @@ def _launch(
     on_error: str,
     log_options: dict[str, Any] | None,
     max_wait: float | None,
+    keep: str,
 ) -> RunResult:
     ir = ir.with_log_dir(os.path.dirname(merged))
     wired = wiring(ir, dep)
@@ -766,7 +793,7 @@ def _launch(
         raise DoraNodeError(
             f"dora node {n}: {err} (log: {merged}; dora output: {os.path.join(rundir, 'dora.log')})"
         )
-    res = _result_from_log(merged, ir, seed, semantics, until)
+    res = _result_from_log(merged, ir, seed, semantics, until, keep)
     res.log_path = None if own_dir else merged
     stopped = launch.stopped_by or next(
         (s["stopped_by"] for s in status.values() if s.get("stopped_by")), None

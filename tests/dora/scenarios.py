@@ -36,10 +36,13 @@ def canonical_run(out: str, until: str = "3", deploy: str = "") -> dict[str, Any
     log = os.path.join(out, "canonical.mcap")
     events = [(1.2, "teleop_event")]
     kw: dict[str, Any] = {"until": float(until), "seed": 4, "events": events}
-    res = _run_dora(canonical.build(), log, deploy, **kw)
+    # keep="last:5": the result holds 5 records; steps() reads the merged log back
+    res = _run_dora(canonical.build(), log, deploy, keep="last:5", **kw)
     sim = canonical.build().run(**kw)
     rep = replay(log, canonical.build())
     return {
+        "kept_all": res.kept_all,
+        "counts_same": res.counts == sim.counts,
         "same": _trace(res) == _trace(sim),
         "diff": _first_diff(_trace(res), _trace(sim)),
         "steps": len(_trace(res)),
@@ -53,9 +56,7 @@ def canonical_run(out: str, until: str = "3", deploy: str = "") -> dict[str, Any
 
 
 def _run_dora(pipe: Any, log: str, deploy: str, **kw: Any) -> Any:
-    if deploy:
-        os.environ["RETRIEVER_DORA_DEPLOY"] = deploy
-    return pipe.run(backend="dora", log=log, max_wait=1.0, **kw)
+    return pipe.run(backend="dora", log=log, max_wait=1.0, deploy=deploy or None, **kw)
 
 
 def _marks(path: str) -> list[dict[str, Any]]:

@@ -24,6 +24,7 @@ def test_canonical_on_dora_one_node_per_flow_gives_the_sim_trace(tmp_path) -> No
     )
     assert r["late"] == 0
     assert r["same"], r["diff"]
+    assert r["counts_same"] and not r["kept_all"]
     assert r["steps"] > 700
     assert r["divergences"] == 0 and r["replay_steps"] > 600
     assert r["yaml"]  # the dataflow is kept next to the log
