@@ -30,7 +30,15 @@ SIZES = [8, 1 << 10, 1 << 16, 1 << 20, 16 << 20, 64 << 20]
 
 
 # -- 1. edge latency ---------------------------------------------------------------------
+# The mechanism is shared with experiments/latency.py: the producer's publish time and
+# the consumer's step start travel as messages (int64 arrays), so it measures flows that
+# run in another process (realtime="process", dora nodes) too; both are read from
+# time.perf_counter_ns, one monotonic clock for every process on this machine.
+WARMUP = 5  # messages dropped at the start of each run
+
+
 class Producer(Source):
+    outputs = ("out", "t")
     emits = ("sent",)
 
     def __init__(self, size: int) -> None:
@@ -38,33 +46,78 @@ class Producer(Source):
 
     def reset(self) -> None:
         self.payload = np.zeros(self.size // 8 or 1, dtype=np.float64)
-        self.publish: list[int] = []
 
-    def step(self, inp: Any) -> np.ndarray:
+    def step(self, inp: Any) -> dict[str, np.ndarray]:
         self.emit("sent")
-        self.publish.append(time.perf_counter_ns())
-        return self.payload  # the same buffer each time: zero-copy, read-only to consumers
+        t = np.array([time.perf_counter_ns()], dtype=np.int64)
+        # the same buffer each time: zero-copy, read-only to consumers
+        return {"out": self.payload, "t": t}
 
 
 class Consumer(Flow):
-    def reset(self) -> None:
-        self.start: list[int] = []
-
-    def step(self, inp: Any) -> None:
-        self.start.append(time.perf_counter_ns())
-        return None
+    def step(self, inp: Any) -> np.ndarray:
+        return np.array([time.perf_counter_ns()], dtype=np.int64)
 
 
-def edge_latency(size: int, n: int) -> list[float]:
-    prod = Producer(size) @ Rate(hz=200)
-    cons = Consumer() @ Trigger("sent")
+class ProcessConsumer(Consumer):
+    """A realtime-process consumer: periodic (it never waits for an input), so it sees
+    a message at its first tick after the publish."""
+
+    realtime: Any = "process"
+    max_missed = 1_000_000  # measure, do not fault
+
+    def __init__(self, slot_bytes: int) -> None:
+        self.slot_bytes = slot_bytes
+
+
+#: the process consumer's rate (Hz): it polls, so its latency includes waiting for a tick
+PROCESS_HZ = 1000
+
+
+def edge_pipeline(size: int, hz: float, mode: str = "trigger") -> tuple[Pipeline, str, str]:
+    """A producer -> consumer pair: the producer at ``hz``; the consumer triggered by
+    each publish (``mode="trigger"``) or a 1 kHz realtime process (``"process"``).
+    Returns the pipeline and the two flow names."""
+    prod = Producer(size, name="producer") @ Rate(hz=hz)
+    if mode == "process":
+        cons: Flow = ProcessConsumer(size + 4096, name="consumer") @ Rate(hz=PROCESS_HZ)
+    elif mode == "trigger":
+        cons = Consumer(name="consumer") @ Trigger("sent")
+    else:
+        raise ValueError(f"edge_pipeline: mode must be 'trigger' or 'process', not {mode!r}")
     with Pipeline("edge") as pipe:
-        prod.then(cons, sync=Latest())
-    pipe.run(backend="trio", until=n / 200)
-    return [(b - a) / 1e3 for a, b in zip(prod.publish, cons.start, strict=False)][5:]
+        prod.then(cons, sync=Latest(), port="payload")
+    return pipe, prod.name, cons.name
 
 
-def channel_latency(size: int, n: int) -> list[float]:
+def edge_samples(res: Any, prod: str = "producer", cons: str = "consumer") -> list[float]:
+    """Latencies (us) publish -> consumer step start from a run of
+    :func:`edge_pipeline`: each message counted once, at the first consumer step that
+    consumed it; the first WARMUP messages dropped."""
+    sent = {m.seq: int(m.value[0]) for m in res.messages(f"{prod}.t")}
+    start = {m.id: int(m.value[0]) for m in res.messages(f"{cons}.out")}
+    seen: set[str] = set()
+    out: list[tuple[int, float]] = []
+    for r in res.steps(cons):
+        ids = r.consumed.get("payload") or []
+        if r.skipped is not None or not ids or not r.outputs or ids[0] in seen:
+            continue
+        seen.add(ids[0])
+        seq = int(ids[0].rpartition("#")[2])
+        out.append((seq, (start[r.outputs[0]] - sent[seq]) / 1e3))
+    return [lat for seq, lat in sorted(out) if seq >= WARMUP]
+
+
+def edge_latency(
+    size: int, n: int, backend: str = "trio", hz: float = 200, mode: str = "trigger"
+) -> list[float]:
+    pipe, prod, cons = edge_pipeline(size, hz, mode)
+    res = pipe.run(backend=backend, until=(n + WARMUP) / hz)
+    return edge_samples(res, prod, cons)
+
+
+def channel_latency(size: int, n: int, hz: float = 200) -> list[float]:
+    """The baseline: a raw trio memory channel handoff of the same payload."""
     import trio
 
     payload = np.zeros(size // 8 or 1, dtype=np.float64)
@@ -79,13 +132,13 @@ def channel_latency(size: int, n: int) -> list[float]:
 
         async with trio.open_nursery() as nursery:
             nursery.start_soon(consumer)
-            for _ in range(n):
-                await trio.sleep(1 / 200)
+            for _ in range(n + WARMUP):
+                await trio.sleep(1 / hz)
                 await send.send((time.perf_counter_ns(), payload))
             await send.aclose()
 
     trio.run(main)
-    return out[5:]
+    return out[WARMUP:]
 
 
 # -- 2. realtime controller ----------------------------------------------------------------
