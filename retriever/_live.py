@@ -90,6 +90,7 @@ class LiveRunner:
         on_error: str,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        semantics: str = "snapshot",
     ) -> None:
         require("trio", what="the trio backend", extra="trio")  # fail early, with the hint
 
@@ -100,6 +101,7 @@ class LiveRunner:
             ir,
             until=until,
             seed=seed,
+            semantics=semantics,
             on_error=on_error,
             on_event=self.on_event,
             wall_start=self._wall_start_of,
@@ -268,7 +270,10 @@ class LiveRunner:
         return DEFAULT_MAX_WAIT
 
     def _unfinished(self, rt: FlowRT, key: int) -> frozenset[str]:
-        """Input ports whose producer's stream is not final up to ``key``."""
+        """Input ports whose producer's stream is not final up to ``key`` (none under
+        ``semantics="arrival"``: a step takes whatever has arrived, never waits)."""
+        if self.engine.arrival:
+            return _NONE
         names = None
         rate_wm = self.rate_wm
         for name, prod in self.inputs[rt.index]:
@@ -709,8 +714,6 @@ def run_trio(
     (default :data:`~retriever.OS_CLOCK`; a :class:`~retriever.VirtualClock` runs the
     live backend in virtual time, see :func:`_trio_clock`)."""
     trio = require("trio", what="the trio backend", extra="trio")
-    if semantics != "snapshot":
-        raise ConfigError("run: the trio backend implements semantics='snapshot' only")
     writer = None
     try:
         live = LiveRunner(
@@ -722,6 +725,7 @@ def run_trio(
             on_error=on_error,
             max_wait=max_wait,
             clock=clock,
+            semantics=semantics,
         )
         live.start_processes()  # fork before the log writer starts its thread
         if log is not None:
