@@ -58,6 +58,9 @@ H0, V0 = 0.5, 0.0  # initial ball height (m) and velocity (m/s): the gradient's 
 DT = 1 / 200  # the physics period
 GAIN, LEAD = 4.0, 0.3  # controller: the paddle tracks LEAD x the ball's height
 FD_EPS = 1e-6
+#: how long a live step waits past its deadline for an unfinished input (s): generous,
+#: so event time holds on a loaded machine; a wait that runs out is recorded ``late``
+MAX_WAIT = 0.1
 #: the largest jitter (s) a step of each flow sleeps (each below its latency budget)
 JITTER = {"physics": 0.001, "sensor": 0.003, "controller": 0.002}
 
@@ -123,9 +126,9 @@ class ProcessController(Controller):
     realtime: Any = "process"
 
 
-def build(backend: str) -> Pipeline:
+def build(backend: str, v0: float = V0) -> Pipeline:
     ctrl_cls = ProcessController if backend == "process" else Controller
-    phys = Physics(JITTER["physics"], name="physics") @ Rate(hz=200)
+    phys = Physics(JITTER["physics"], v0, name="physics") @ Rate(hz=200)
     sens = Sensor(JITTER["sensor"], name="sensor") @ Rate(hz=40, latency=0.005)
     ctrl = ctrl_cls(JITTER["controller"], name="controller") @ Rate(
         hz=20, phase=0.0125, latency=0.003
@@ -143,7 +146,8 @@ class Realized:
     consumed decides what it computed from; evaluated for any initial velocity, with
     floats or torch tensors."""
 
-    def __init__(self, res: Any) -> None:
+    def __init__(self, res: Any, v0: float = V0) -> None:
+        self.v0 = v0
         self.steps = [r for r in res.steps() if r.skipped is None]
         self.by_out = {o: r for r in self.steps for o in r.outputs}
         self.physics = [r for r in self.steps if r.flow == "physics"]
@@ -183,7 +187,7 @@ class Realized:
     def check(self) -> list[int]:
         """Rebuild at the run's own v0 and compare every value the run published (bit
         for bit); returns the impact ticks."""
-        _h, impacts, vals = self.evaluate(V0)
+        _h, impacts, vals = self.evaluate(self.v0)
         for mid, mine in vals.items():
             got = np.asarray(self.recorded[mid], dtype=np.float64)
             if got.shape != (len(mine),) or any(
@@ -193,8 +197,8 @@ class Realized:
         return impacts
 
     def grad_fd(self, eps: float = FD_EPS) -> float:
-        hp, ip, _ = self.evaluate(V0 + eps)
-        hm, im, _ = self.evaluate(V0 - eps)
+        hp, ip, _ = self.evaluate(self.v0 + eps)
+        hm, im, _ = self.evaluate(self.v0 - eps)
         if ip != im:
             raise AssertionError("a finite-difference step crossed an impact guard")
         return float((hp - hm) / (2 * eps))
@@ -202,7 +206,7 @@ class Realized:
     def grad_torch(self) -> float:
         import torch
 
-        v0 = torch.tensor(V0, dtype=torch.float64, requires_grad=True)
+        v0 = torch.tensor(self.v0, dtype=torch.float64, requires_grad=True)
         h, _, _ = self.evaluate(v0)
         h.backward()
         assert v0.grad is not None
@@ -228,11 +232,13 @@ def have_torch() -> bool:
 
 def one_run(backend: str, semantics: str, seed: int, use_torch: bool) -> dict[str, Any]:
     pipe = build(backend)
+    live = {} if backend == "sim" else {"max_wait": MAX_WAIT}
     res = pipe.run(
         backend="trio" if backend == "process" else backend,
         until=UNTIL,
         seed=seed,
         semantics=SEMANTICS[semantics],
+        **live,
     )
     g = Realized(res)
     impacts = g.check()

@@ -16,10 +16,12 @@ of this machine). Backends:
   dora-native  two plain dora-rs Python nodes, the same payloads and dataflow shape
 
 The producer runs at 200 Hz up to 1 MB, 50 Hz up to 16 MB, 20 Hz above, so no edge is
-throughput-bound (``process`` above 1 MB: 5 Hz and 2 Hz, as its parent copies every
-message into shared memory, slower than that period). The dora rows run inside a private
-network namespace that this command makes (``experiments/_netns.py``); a backend that
-is not installed gets a row with no numbers and 0 trials, never made-up ones.
+throughput-bound (``process`` above 128 KB: 50, 5 and 2 Hz, as its parent copies every
+message into shared memory, slower than that period). A periodic consumer may miss a
+message (a newer one arrived first): ``trials`` counts the messages measured. The dora
+rows run inside a private network namespace that this command makes
+(``experiments/_netns.py``); a backend that is not installed gets a row with no
+numbers and 0 trials, never made-up ones.
 """
 
 from __future__ import annotations
@@ -51,14 +53,20 @@ DORA_NATIVE_WARMUP_S = 2.0  # 8 B messages first: dora's shared-memory routes co
 
 
 def rate_hz(size: int, backend: str = "") -> int:
-    if backend == "process" and size > 1 << 20:
+    if backend == "process" and size > 128 << 10:
         # the parent encodes each message into the child's shared-memory slot (a copy,
-        # ~3 ms/MB here): above 1 MB it needs a slower producer to keep up
-        return 5 if size <= 16 << 20 else 2
+        # ~3 ms/MB here): large payloads need a slower producer for it to keep up
+        return 50 if size <= 1 << 20 else 5 if size <= 16 << 20 else 2
     return 200 if size <= 1 << 20 else 50 if size <= 16 << 20 else 20
 
 
+#: ``--trials``: the number of trials per row, overriding the defaults below
+TRIALS: int | None = None
+
+
 def trials(size: int, quick: bool, backend: str = "") -> int:
+    if TRIALS is not None:
+        return TRIALS
     if quick or (backend == "process" and size > 1 << 20):
         return 30
     return 300 if size <= 1 << 20 else 100
@@ -186,6 +194,7 @@ def isolated(backends: list[str], sizes: list[int], quick: bool) -> list[dict[st
             ",".join(map(str, sizes)),
         ]
         argv += ["--quick"] if quick else []  # fmt: skip
+        argv += [] if TRIALS is None else ["--trials", str(TRIALS)]
         budget = 300 + sum(trials(s, quick) / rate_hz(s) * 6 + 30 for s in sizes) * len(backends)
         done = _netns.run_isolated(argv, timeout=budget)
         sys.stdout.write(done.stdout)
@@ -267,6 +276,7 @@ def main() -> None:
     ap.add_argument("--out", required=True, type=Path, help="output directory")
     ap.add_argument("--quick", action="store_true", help="5 sizes, 30 trials each")
     ap.add_argument("--backends", default=",".join(BACKENDS))
+    ap.add_argument("--trials", type=int, help="trials per size (default 300/100; quick 30)")
     ap.add_argument("--sizes", help=argparse.SUPPRESS)  # the isolated child's sizes
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -274,6 +284,10 @@ def main() -> None:
     bad = [b for b in backends if b not in BACKENDS]
     if bad:
         ap.error(f"unknown backend {bad[0]!r}; expected some of {', '.join(BACKENDS)}")
+    if args.trials is not None and args.trials < 1:
+        ap.error(f"--trials must be >= 1, got {args.trials}")
+    global TRIALS
+    TRIALS = args.trials
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else (
         QUICK_SIZES if args.quick else SIZES)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
