@@ -30,33 +30,42 @@ SIZES = [8, 1 << 10, 1 << 16, 1 << 20, 16 << 20, 64 << 20]
 
 
 # -- 1. edge latency ---------------------------------------------------------------------
-# The mechanism is shared with experiments/latency.py: the producer's publish time and
-# the consumer's step start travel as messages (int64 arrays), so it measures flows that
-# run in another process (realtime="process", dora nodes) too; both are read from
-# time.perf_counter_ns, one monotonic clock for every process on this machine.
+# The mechanism is shared with experiments/latency.py: the producer's publish time
+# travels with the payload (its output "t"), and the consumer outputs it with its own
+# step start, so it measures flows that run in another process (realtime="process",
+# dora nodes) too; both are read from time.perf_counter_ns, one monotonic clock for
+# every process on this machine. The producer is a Flow without inputs, not a Source,
+# so that its outputs can be logged as IDs only (``log="ids"``: a dora run always logs,
+# and 64 MB payloads are not worth writing).
 WARMUP = 5  # messages dropped at the start of each run
 
 
-class Producer(Source):
+class Producer(Flow):
+    """Publishes the payload (8 B during the first ``warm`` ticks) and its publish time."""
+
     outputs = ("out", "t")
     emits = ("sent",)
 
-    def __init__(self, size: int) -> None:
-        self.size = size
+    def __init__(self, size: int, warm: int = WARMUP) -> None:
+        self.size, self.warm = size, warm
 
     def reset(self) -> None:
         self.payload = np.zeros(self.size // 8 or 1, dtype=np.float64)
+        self.small = np.zeros(1, dtype=np.float64)
 
-    def step(self, inp: Any) -> dict[str, np.ndarray]:
+    def step(self, inp: Any) -> dict[str, Any]:
         self.emit("sent")
-        t = np.array([time.perf_counter_ns()], dtype=np.int64)
         # the same buffer each time: zero-copy, read-only to consumers
-        return {"out": self.payload, "t": t}
+        out = self.small if self.tick < self.warm else self.payload
+        return {"out": out, "t": time.perf_counter_ns()}
 
 
 class Consumer(Flow):
-    def step(self, inp: Any) -> np.ndarray:
-        return np.array([time.perf_counter_ns()], dtype=np.int64)
+    def step(self, inp: Any) -> np.ndarray | None:
+        t = time.perf_counter_ns()
+        if inp.t is None:
+            return None
+        return np.array([inp.t, t], dtype=np.int64)  # publish time, step start
 
 
 class ProcessConsumer(Consumer):
@@ -74,11 +83,13 @@ class ProcessConsumer(Consumer):
 PROCESS_HZ = 1000
 
 
-def edge_pipeline(size: int, hz: float, mode: str = "trigger") -> tuple[Pipeline, str, str]:
+def edge_pipeline(
+    size: int, hz: float, mode: str = "trigger", warm: int = WARMUP
+) -> tuple[Pipeline, str, str]:
     """A producer -> consumer pair: the producer at ``hz``; the consumer triggered by
     each publish (``mode="trigger"``) or a 1 kHz realtime process (``"process"``).
     Returns the pipeline and the two flow names."""
-    prod = Producer(size, name="producer") @ Rate(hz=hz)
+    prod = Producer(size, warm, name="producer", log="ids") @ Rate(hz=hz)
     if mode == "process":
         cons: Flow = ProcessConsumer(size + 4096, name="consumer") @ Rate(hz=PROCESS_HZ)
     elif mode == "trigger":
@@ -87,33 +98,52 @@ def edge_pipeline(size: int, hz: float, mode: str = "trigger") -> tuple[Pipeline
         raise ValueError(f"edge_pipeline: mode must be 'trigger' or 'process', not {mode!r}")
     with Pipeline("edge") as pipe:
         prod.then(cons, sync=Latest(), port="payload")
+        prod["t"].then(cons, sync=Latest(), port="t")
     return pipe, prod.name, cons.name
 
 
-def edge_samples(res: Any, prod: str = "producer", cons: str = "consumer") -> list[float]:
+def edge_samples(res: Any, cons: str = "consumer", warm: int = WARMUP) -> list[float]:
     """Latencies (us) publish -> consumer step start from a run of
     :func:`edge_pipeline`: each message counted once, at the first consumer step that
-    consumed it; the first WARMUP messages dropped."""
-    sent = {m.seq: int(m.value[0]) for m in res.messages(f"{prod}.t")}
-    start = {m.id: int(m.value[0]) for m in res.messages(f"{cons}.out")}
+    consumed it; the first ``warm`` messages dropped."""
+    stamps = {m.id: m.value for m in res.messages(f"{cons}.out")}
     seen: set[str] = set()
     out: list[tuple[int, float]] = []
+    broken: list[int] = []
     for r in res.steps(cons):
         ids = r.consumed.get("payload") or []
         if r.skipped is not None or not ids or not r.outputs or ids[0] in seen:
             continue
         seen.add(ids[0])
         seq = int(ids[0].rpartition("#")[2])
-        out.append((seq, (start[r.outputs[0]] - sent[seq]) / 1e3))
-    return [lat for seq, lat in sorted(out) if seq >= WARMUP]
+        t_ids = r.consumed.get("t") or [""]
+        if int(t_ids[0].rpartition("#")[2] or -1) != seq:
+            # "out" and "t" of one step share a tag: a snapshot holds both or neither
+            broken.append(r.tick)
+            continue
+        sent, start = (int(x) for x in stamps[r.outputs[0]])
+        out.append((seq, (start - sent) / 1e3))
+    if broken:
+        print(
+            f"  {len(broken)} consumer steps saw a payload without its publish time "
+            f"(ticks {broken[:5]}...): not counted",
+            flush=True,
+        )
+    return [lat for seq, lat in sorted(out) if seq >= warm]
 
 
 def edge_latency(
-    size: int, n: int, backend: str = "trio", hz: float = 200, mode: str = "trigger"
+    size: int,
+    n: int,
+    backend: str = "trio",
+    hz: float = 200,
+    mode: str = "trigger",
+    warm: int = WARMUP,
 ) -> list[float]:
-    pipe, prod, cons = edge_pipeline(size, hz, mode)
-    res = pipe.run(backend=backend, until=(n + WARMUP) / hz)
-    return edge_samples(res, prod, cons)
+    """``n`` latencies (us) of ``size`` B messages at ``hz``, after ``warm`` 8 B ones."""
+    pipe, _prod, cons = edge_pipeline(size, hz, mode, warm)
+    res = pipe.run(backend=backend, until=(n + warm) / hz)
+    return edge_samples(res, cons, warm)
 
 
 def channel_latency(size: int, n: int, hz: float = 200) -> list[float]:

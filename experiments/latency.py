@@ -50,6 +50,7 @@ SIZES = [8, 1 << 10, 1 << 14, 1 << 17, 1 << 20, 4 << 20, 16 << 20, 64 << 20]
 QUICK_SIZES = [8, 1 << 10, 1 << 20, 16 << 20, 64 << 20]
 COLUMNS = ("backend", "payload_bytes", "p50_us", "p99_us", "trials")
 DORA_NATIVE_WARMUP_S = 2.0  # 8 B messages first: dora's shared-memory routes come up
+DORA_WARMUP_S = 0.5  # retriever on dora starts its nodes 2 s before t = 0 already
 
 
 def rate_hz(size: int, backend: str = "") -> int:
@@ -98,8 +99,9 @@ def measure(backend: str, size: int, n: int) -> list[float]:
         return bench_live.edge_latency(size, n, backend="trio", hz=hz)
     if backend == "process":
         return bench_live.edge_latency(size, n, backend="trio", hz=hz, mode="process")
-    if backend == "dora":
-        return bench_live.edge_latency(size, n, backend="dora", hz=hz)
+    if backend == "dora":  # an 8 B warm-up too
+        warm = round(DORA_WARMUP_S * hz)
+        return bench_live.edge_latency(size, n, backend="dora", hz=hz, warm=warm)
     if backend == "dora-native":
         return dora_native(size, n, hz)
     raise ValueError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
