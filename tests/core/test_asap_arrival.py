@@ -59,3 +59,30 @@ def test_arrival_semantics_makes_outputs_visible_at_production() -> None:
     first_snap = next(r for r in snap.steps("ctrl") if r.consumed["model"])
     first_arr = next(r for r in arr.steps("ctrl") if r.consumed["model"])
     assert first_arr.tag < first_snap.tag  # no modelled latency: seen at once
+
+
+def test_trio_backend_runs_the_arrival_baseline() -> None:
+    """Live, arrival time ignores the declared latency (50 ms here) and waits for no
+    watermark: the controller takes the model's output at its first tick after the
+    step finished, and no input is ever marked late."""
+
+    def wiring() -> Pipeline:
+        with Pipeline("L") as pipe:
+            cam = Cam(name="cam") @ Rate(hz=20)
+            model = Model(name="model") @ Rate(hz=5, latency=0.05)
+            cam.then(model, sync=Latest())
+            model.then(Ctrl(name="ctrl") @ Rate(hz=100), sync=Latest())
+        return pipe
+
+    snap = wiring().run(backend="trio", until=0.5, seed=0)
+    arr = wiring().run(backend="trio", until=0.5, seed=0, semantics="arrival")
+    assert arr.semantics == "arrival" and arr.backend == "trio"
+
+    def first_age(res: Any) -> int:
+        """Age (ns) of the first model output the controller consumed."""
+        r = next(r for r in res.steps("ctrl") if r.consumed["model"])
+        return r.tag[0] - res.message(r.consumed["model"][0]).t_ns
+
+    assert first_age(snap) >= 50_000_000  # visible at t + L, not before
+    assert first_age(arr) < 50_000_000  # seen at the first tick after the step ran
+    assert all(not r.late for r in arr.steps())
