@@ -44,7 +44,7 @@ sys.path.insert(0, str(HERE.parent / "benchmarks"))
 import _netns  # noqa: E402  (experiments/_netns.py)
 import bench_live  # noqa: E402  (benchmarks/bench_live.py: the edge mechanism)
 
-BACKENDS = ("channel", "trio", "process", "dora", "dora-native")
+BACKENDS = ("channel", "trio", "process", "dora-native", "dora")
 DORA = ("dora", "dora-native")
 SIZES = [8, 1 << 10, 1 << 14, 1 << 17, 1 << 20, 4 << 20, 16 << 20, 64 << 20]
 QUICK_SIZES = [8, 1 << 10, 1 << 20, 16 << 20, 64 << 20]
@@ -173,7 +173,12 @@ def run_backends(backends: list[str], sizes: list[int], quick: bool) -> list[dic
             rows += [row(b, s, []) for s in sizes]
             continue
         for s in sizes:
-            lat = measure(b, s, trials(s, quick, b))
+            try:
+                lat = measure(b, s, trials(s, quick, b))
+            except Exception as e:  # a failed row is reported as such, never left out
+                why = " ".join(str(e).split())[:400]
+                print(f"{b:>12} {fmt(s):>7} FAILED: {type(e).__name__}: {why}", flush=True)
+                lat = []
             rows.append(row(b, s, lat))
             r = rows[-1]
             print(f"{b:>12} {fmt(s):>7} p50 {r['p50_us']:>9} us  p99 {r['p99_us']:>9} us  "
@@ -303,7 +308,11 @@ def main() -> None:
         ready = [b for b in remote if unavailable(b) is None]
         rows += run_backends([b for b in remote if b not in ready], sizes, args.quick)
         if ready:
-            rows += isolated(ready, sizes, args.quick)
+            try:
+                rows += isolated(ready, sizes, args.quick)
+            except (RuntimeError, subprocess.TimeoutExpired) as e:
+                print(f"the isolated dora rows failed: {e}", flush=True)
+                rows += [row(b, s, []) for b in ready for s in sizes]
     order = {b: i for i, b in enumerate(BACKENDS)}
     rows.sort(key=lambda r: (order[str(r["backend"])], int(r["payload_bytes"])))
     write_csv(args.out / "latency.csv", rows)
