@@ -290,11 +290,14 @@ def run_local(backends: list[str], n: int, progress: Callable[[str], None]) -> l
             t0 = time.monotonic()
             for seed in range(n):
                 runs.append(one_run(b, sem, seed, use_torch))
-            cell = summarize([r for r in runs if r["backend"] == b and r["semantics"] == sem])
-            c = cell[b][sem]
+            mine = [r for r in runs if r["backend"] == b and r["semantics"] == sem]
+            c = summarize(mine)[b][sem]
             wall = time.monotonic() - t0
+            on_time = {r["trace"] for r in mine if r["late"] == 0}
             progress(f"{b:>8} {sem:>8}: {c['traces']} trace(s), grad {c['grad_mean']:+.6f} "
-                     f"± {c['grad_std']:.2e} over {n} runs ({wall:.0f} s)")  # fmt: skip
+                     f"± {c['grad_std']:.2e} over {n} runs ({wall:.0f} s); "
+                     f"{sum(1 for r in mine if r['late'])} runs with late inputs, the "
+                     f"others {len(on_time)} trace(s)")  # fmt: skip
     return runs
 
 
@@ -320,11 +323,17 @@ def plot(path: Path, runs: list[dict[str, Any]], backends: list[str]) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    edges = np.histogram_bin_edges([r["grad"] for r in runs] or [0.0], bins=60)
+    ref = [r["grad"] for r in runs if r["backend"] == "sim" and r["semantics"] == "event"]
     for ax, sem in zip(axes, SEMANTICS, strict=True):
         for i, b in enumerate(backends):
             g = [r["grad"] for r in runs if r["backend"] == b and r["semantics"] == sem]
             if g:
-                ax.hist(g, bins=30, alpha=0.5, color=f"C{i}", label=f"{b} ({len(g)} runs)")
+                n = len({r["trace"] for r in runs if r["backend"] == b and r["semantics"] == sem})
+                ax.hist(g, bins=edges, histtype="step", linewidth=1.6, color=f"C{i}",
+                        label=f"{b}: {len(g)} runs, {n} trace(s)")  # fmt: skip
+        if ref:
+            ax.axvline(ref[0], color="k", linestyle=":", linewidth=1, label="sim, event time")
         ax.set_title(f"{sem} semantics")
         ax.set_xlabel("d(final height) / d(initial velocity)")
         ax.ticklabel_format(axis="x", useOffset=False)
