@@ -186,6 +186,8 @@ class Pipeline:
         log_options: dict[str, Any] | None = None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        keep: str = "all",
+        viewer: Any = None,
     ) -> RunResult:
         """Run the program until logical time ``until`` (s, half-open: every tick with
         time < until runs). See docs/design.md §5 for the backends.
@@ -196,10 +198,17 @@ class Pipeline:
         with them marked late (default: half the consumer's period, at most 50 ms);
         ``clock`` (live only): the time source, :data:`~retriever.OS_CLOCK` by default — a
         :class:`~retriever.VirtualClock` runs a live backend in virtual time (tests).
-        The sim backend is virtual time by construction and takes no clock."""
-        from ._backends import get_backend
+        The sim backend is virtual time by construction and takes no clock.
+        ``keep``: the records a run keeps in memory — ``"all"`` (default), ``"none"`` or
+        ``"last:N"``; with a log the others are read back from it (docs/design.md §7,
+        :class:`~retriever.RunResult`). ``viewer`` (live only): a
+        :class:`retriever.log.LiveViewer` serving the run to Foxglove (docs/foxglove.md)."""
+        from ._backends import get_backend, optional_options
+        from ._result import parse_keep
 
+        parse_keep(keep)
         runner = get_backend(backend)
+        extra = optional_options(runner, backend, keep=keep, viewer=viewer)
         ir = self.compile()
         if log is not None:  # replay finds program files relative to the log, too
             ir = ir.with_log_dir(os.path.dirname(os.path.abspath(log)))
@@ -215,6 +224,7 @@ class Pipeline:
             log_options=log_options,
             max_wait=max_wait,
             clock=clock,
+            **extra,
         )
 
     def __repr__(self) -> str:

@@ -15,6 +15,11 @@ previous step (a 1 kHz controller reading a 200 Hz state) reuses those messages,
 plain ``Latest`` port their value, so a message is looked up and decoded once, not
 once per step. Every step is still fed its record's messages and every output hashed
 and compared. ``benchmarks/bench_log.py`` measures it.
+
+Memory: records stream from the log one at a time. A recomputed output is held only
+while a re-executed flow may still read it: each reading port's selections never move
+back (every sync policy), so once every reader of a stream has consumed past a
+message, the message is freed (``ReplayReport.held_peak`` is the most held at once).
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from ._ir import GraphIR
 from ._pipeline import Pipeline
 from ._program import import_object
 from ._records import ROW, Message, StepRecord
+from ._result import RunResult
 from ._runtime import StepContext, call_step, seed_flow
 from ._sync import PortMeta
 
@@ -68,12 +74,14 @@ class Divergence:
 @dataclass
 class ReplayReport:
     """``steps``: records replayed (executed and skipped) of the re-executed flows;
-    ``divergences``: every mismatch in tag order; ``first_divergence`` or None."""
+    ``divergences``: every mismatch in tag order; ``first_divergence`` or None;
+    ``held_peak``: the most recomputed outputs held at once for re-executed readers."""
 
     steps: int = 0
     executed: int = 0
     divergences: list[Divergence] = field(default_factory=list)
     flows: tuple[str, ...] = ()
+    held_peak: int = 0
 
     @property
     def first_divergence(self) -> Divergence | None:
@@ -104,6 +112,16 @@ class _Trace:
     def __init__(self, source: Any) -> None:
         #: the log file replayed (None for a RunResult): where replay may load code from
         self.log_path: str | None = None
+        #: a RunResult of this process (its classes ran here: no trust rules apply)
+        self.from_result = isinstance(source, RunResult)
+        if isinstance(source, RunResult) and not source.kept_all:
+            if source.log_path is None:
+                raise ConfigError(
+                    f"replay: the run kept {'no' if source.keep == 'none' else 'not all'} "
+                    f"records (keep={source.keep!r}) and wrote no log; run with log=PATH "
+                    "or keep='all' to replay it"
+                )
+            source = source.log_path  # its records and messages are in the log
         if isinstance(source, (str, os.PathLike)):
             from . import log as _log
 
@@ -153,24 +171,49 @@ class _Trace:
         return m
 
 
+class FromLog(Flow):
+    """Stands in, in a program rebuilt from a log, for a flow replay cannot rebuild
+    (its constructor arguments were not recorded, or its class cannot be imported).
+    It has the recorded flow's name, clock and outputs; replay takes its outputs from
+    the log and refuses to re-execute it, saying ``why``."""
+
+    replays = False
+
+    def __init__(self, why: str) -> None:
+        self.why = why
+
+    def step(self, inp: Any) -> Any:
+        raise ConfigError(f"flow {self.name}: replay cannot re-execute it: {self.why}")
+
+
+def _rebuild_problem(f: Any) -> str | None:
+    if f.args is None:
+        return "its constructor arguments were not JSON-serializable"
+    if "<locals>" in f.class_path:
+        return f"its class {f.class_path} is defined inside a function"
+    return None
+
+
 def pipeline_from_ir(ir: GraphIR) -> Pipeline:
     """Rebuild a program from its IR: classes by path, the recorded constructor
-    arguments, clocks, and edges in declaration order."""
+    arguments, clocks, and edges in declaration order. A flow that cannot be rebuilt
+    becomes a :class:`FromLog` stand-in (its outputs come from the log)."""
     from ._clocks import clock_from_json
     from ._sync import policy_from_json
 
     flows: dict[str, Flow] = {}
     for f in ir.flows:
-        if f.args is None:
-            raise ConfigError(
-                f"flow {f.name}: cannot rebuild it from the log because its constructor "
-                "arguments were not JSON-serializable; pass the pipeline to replay()"
+        assert f.clock is not None
+        why = _rebuild_problem(f)
+        if why is not None:
+            stand_in: Any = type(
+                FromLog.__name__,
+                (FromLog,),
+                {"outputs": f.outputs, "emits": f.emits, "is_source": f.source},
             )
-        if "<locals>" in f.class_path:
-            raise ConfigError(
-                f"flow {f.name}: class {f.class_path} is defined inside a function and "
-                "cannot be imported; pass the pipeline to replay()"
-            )
+            flows[f.name] = stand_in(why, name=f.name, log=f.log) @ clock_from_json(f.clock)
+            continue
+        assert f.args is not None  # _rebuild_problem said so
         cls = import_object(f.class_path)
         if not (isinstance(cls, type) and issubclass(cls, Flow)):
             raise ConfigError(
@@ -178,7 +221,6 @@ def pipeline_from_ir(ir: GraphIR) -> Pipeline:
             )
         make: Any = cls  # the metaclass takes name= and log=
         inst = make(*f.args["args"], name=f.name, log=f.log, **f.args["kwargs"])
-        assert f.clock is not None
         flows[f.name] = inst @ clock_from_json(f.clock)
     with Pipeline(ir.name) as pipe:
         for name in (f.name for f in ir.flows):
@@ -192,10 +234,22 @@ def pipeline_from_ir(ir: GraphIR) -> Pipeline:
     return pipe
 
 
+def replays(f: Flow) -> bool:
+    """Whether replay re-executes ``f`` by default: every flow but the sources and
+    those whose outputs come from the log (``replays = False``: hardware-facing flows
+    and :class:`FromLog` stand-ins)."""
+    return not f.is_source and f.replays
+
+
 def _swap_in(original: Flow, repl: Flow | type | str) -> Flow:
     if isinstance(repl, str):
         repl = import_object(repl)
     if isinstance(repl, type):
+        if isinstance(original, FromLog):  # no recorded arguments to build it with
+            raise ConfigError(
+                f"swap for {original.name}: {original.why}, so a class cannot be built "
+                "with them; swap in a Flow instance"
+            )
         args, kwargs = original._init_args
         repl = repl(*args, name=original.name, **kwargs)
     if not isinstance(repl, Flow):
@@ -224,7 +278,7 @@ def replay(
     ``pipeline``: the program (default: rebuilt from the recorded IR — from a log,
     only from the places docs/replay.md "Which code replay runs" trusts, unless
     ``trust_log``; a name that is not a Flow class is never called). ``flows``: names
-    to re-execute (default: every non-source flow). ``swap``: {name: Flow instance,
+    to re-execute (default: every flow :func:`replays` selects). ``swap``: {name: Flow instance,
     class or "pkg.mod:Class"} runs a different flow on the recorded inputs
     (counterfactual replay). ``until``: stop at this tag time (s). ``progress`` is
     called with the number of records read so far, every 1000 records (from a log,
@@ -233,7 +287,7 @@ def replay(
     trace = _Trace(source)
     if pipeline is not None:
         pipe = pipeline
-    elif trace.log_path is not None:  # a log came from elsewhere: the trust rules apply
+    elif trace.log_path is not None and not trace.from_result:  # from elsewhere: trust rules
         from ._logprogram import pipeline_from_log
 
         pipe = pipeline_from_log(trace.ir, trace.log_path, trust=trust_log)
@@ -244,13 +298,17 @@ def replay(
     for name in recorded - set(by_name):
         raise ConfigError(f"replay: the log has flow {name!r}, which the pipeline lacks")
     if flows is None:
-        chosen = {n for n, f in by_name.items() if not f.is_source and n in recorded}
+        chosen = {n for n, f in by_name.items() if replays(f) and n in recorded}
     else:
         chosen = set(flows)
         for n in sorted(chosen - set(by_name)):
             raise ConfigError(
                 f"replay: no flow {n!r} to re-execute; flows: {', '.join(sorted(by_name))}"
             )
+        for n in sorted(chosen):
+            f = by_name[n]
+            if isinstance(f, FromLog) and n not in (swap or {}):
+                raise ConfigError(f"replay: flow {n!r} cannot be re-executed: {f.why}")
     for name, repl in (swap or {}).items():
         if name not in by_name:
             raise ConfigError(f"replay: cannot swap {name!r}: no such flow")
@@ -265,10 +323,15 @@ def replay(
         if e.producer.name in chosen and e.consumer.name in chosen
     }
     inputs: dict[str, list[_Input]] = {n: [] for n in chosen}
+    held: dict[str, _Held] = {}  # kept stream -> its re-executed readers
     for e in pipe.edges:
         c, p = e.consumer.name, e.producer.name
         if c in chosen:
-            inputs[c].append(_Input(make_port(e.port, e.where, e.sync, p), p, p in chosen))
+            inp = _Input(make_port(e.port, e.where, e.sync, p), p, p in chosen)
+            inputs[c].append(inp)
+            if inp.own:
+                inp.held = held.setdefault(e.stream, _Held(e.stream))
+                inp.held.readers.append(inp)
     report = ReplayReport(flows=tuple(sorted(chosen)))
     runners: dict[str, _FlowReplay] = {}
     for n in sorted(chosen):
@@ -310,6 +373,26 @@ _SKIPPED, _LATE, _EVENTS, _DETAIL = ROW.skipped, ROW.late, ROW.events, ROW.detai
 _NOTHING: tuple[str, ...] = ()  # the IDs of a port the record does not list
 
 
+class _Held:
+    """The recomputed messages of one stream that re-executed flows read, and those
+    readers: a message is freed once every reader consumed past it."""
+
+    __slots__ = ("freed", "name", "readers")
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.readers: list[_Input] = []
+        self.freed = 0  # messages with seq < freed are gone
+
+    def release(self, produced: dict[str, Message]) -> None:
+        low = min(r.mark for r in self.readers)
+        name = self.name
+        for seq in range(self.freed, low):
+            produced.pop(f"{name}#{seq}", None)
+        if low > self.freed:
+            self.freed = low
+
+
 class _Input:
     """One input port of a re-executed flow, and the messages its last step got: a
     high-rate consumer of a slower stream gets the same message many steps running,
@@ -317,7 +400,9 @@ class _Input:
 
     __slots__ = (
         "default",
+        "held",
         "ids",
+        "mark",
         "msgs",
         "name",
         "own",
@@ -340,6 +425,8 @@ class _Input:
         self.msgs: list[Message] = []  # ...their messages...
         self.stream: Stream | None = None  # ...as a Stream (non-plain ports)...
         self.value: Any = self.default  # ...and the value they give (plain ports)
+        self.held: _Held | None = None  # own: the stream's recomputed messages
+        self.mark = 0  # own: the lowest seq this port may still read
 
     def selection(self) -> Selection:
         return self.port.replay_selection(len(self.msgs))
@@ -369,6 +456,7 @@ class _FlowReplay:
             sname = f"{flow.name}.{o}"
             self.outs[o] = [sname, 0, sname in keep]
         self.divergences = report.divergences
+        self.report = report
 
     def diverge(self, row: Sequence[Any], kind: str, expected: Any, got: Any) -> None:
         t, m = row[_TAG]
@@ -390,6 +478,12 @@ class _FlowReplay:
                 return False
             msgs.append(m)
         inp.ids, inp.msgs, inp.stream = ids, msgs, None
+        if own and msgs:  # this port never reads below what it just consumed
+            low = min(m.seq for m in msgs)
+            if low > inp.mark:
+                inp.mark = low
+                assert inp.held is not None
+                inp.held.release(produced)
         if inp.plain:
             inp.value = msgs[0].value if msgs else inp.default
         return True
@@ -457,7 +551,10 @@ class _FlowReplay:
                 value.setflags(write=False)  # as the backends hand outputs on
             mid = f"{sname}#{seq}"
             if kept:
-                self.produced[mid] = Message(sname, seq, 0, t_ns, value)
+                produced = self.produced
+                produced[mid] = Message(sname, seq, 0, t_ns, value)
+                if len(produced) > self.report.held_peak:
+                    self.report.held_peak = len(produced)
             ids.append(mid)
             try:
                 hashes.append(hash_value(value))
