@@ -4,31 +4,24 @@ dora-rs and zenoh scout by UDP multicast: here they run only inside a namespace 
 for the run, where ``lo`` is the only interface, so no packet can leave the machine.
 The command also gets its own PID namespace: it is process 1 there, so when it ends
 (or is killed on timeout) the kernel ends every process it started — dora daemons,
-coordinators, nodes — and nothing outlives the experiment. Needs root (as CI runs).
+coordinators, nodes — and nothing outlives the experiment (retriever's own
+``_netns.private_argv`` makes the network namespace only; an experiment that starts
+dora daemons wants them gone with it). Needs root (as CI runs).
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import tempfile
 from collections.abc import Sequence
 
+from retriever._netns import available  # can private namespaces be made here? (None: yes)
+
 __all__ = ["available", "run_isolated"]
 
 _INNER = 'ip link set lo up && exec "$0" "$@"'
-
-
-def available() -> str | None:
-    """None when private namespaces can be made here, else why not."""
-    for tool in ("unshare", "ip"):
-        if shutil.which(tool) is None:
-            return f"`{tool}` is not installed"
-    if os.geteuid() != 0:
-        return "private network namespaces need root"
-    return None
 
 
 def run_isolated(

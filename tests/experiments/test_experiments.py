@@ -132,3 +132,18 @@ def test_torch_gradient_matches_finite_differences() -> None:
     res = hd.build("sim").run(backend="sim", until=hd.UNTIL, seed=0)
     g = hd.Realized(res)
     assert g.grad_torch() == pytest.approx(g.grad_fd(), rel=1e-6)
+
+
+def test_isolated_runs_see_only_loopback_and_leave_no_process() -> None:
+    import _netns  # experiments/_netns.py
+
+    why = _netns.available()
+    if why is not None:
+        pytest.skip(f"no private namespaces here: {why}")
+    links = _netns.run_isolated(["ip", "-o", "link"], timeout=30).stdout.splitlines()
+    assert [ln.split(":")[1].strip() for ln in links] == ["lo"]
+    marker = "3141.5926"  # a sleep only this test starts
+    with pytest.raises(subprocess.TimeoutExpired):
+        _netns.run_isolated(["sh", "-c", f"sleep {marker} & sleep {marker}"], timeout=1)
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True, check=True)
+    assert not [ln for ln in ps.stdout.splitlines() if f"sleep {marker}" in ln]
