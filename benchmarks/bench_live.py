@@ -30,41 +30,124 @@ SIZES = [8, 1 << 10, 1 << 16, 1 << 20, 16 << 20, 64 << 20]
 
 
 # -- 1. edge latency ---------------------------------------------------------------------
-class Producer(Source):
+# The mechanism is shared with experiments/latency.py: the producer's publish time
+# travels with the payload (its output "t"), and the consumer outputs it with its own
+# step start, so it measures flows that run in another process (realtime="process",
+# dora nodes) too; both are read from time.perf_counter_ns, one monotonic clock for
+# every process on this machine. The producer is a Flow without inputs, not a Source,
+# so that its outputs can be logged as IDs only (``log="ids"``: a dora run always logs,
+# and 64 MB payloads are not worth writing).
+WARMUP = 5  # messages dropped at the start of each run
+
+
+class Producer(Flow):
+    """Publishes the payload (8 B during the first ``warm`` ticks) and its publish time."""
+
+    outputs = ("out", "t")
     emits = ("sent",)
 
-    def __init__(self, size: int) -> None:
-        self.size = size
+    def __init__(self, size: int, warm: int = WARMUP) -> None:
+        self.size, self.warm = size, warm
 
     def reset(self) -> None:
         self.payload = np.zeros(self.size // 8 or 1, dtype=np.float64)
-        self.publish: list[int] = []
+        self.small = np.zeros(1, dtype=np.float64)
 
-    def step(self, inp: Any) -> np.ndarray:
+    def step(self, inp: Any) -> dict[str, Any]:
         self.emit("sent")
-        self.publish.append(time.perf_counter_ns())
-        return self.payload  # the same buffer each time: zero-copy, read-only to consumers
+        # the same buffer each time: zero-copy, read-only to consumers
+        out = self.small if self.tick < self.warm else self.payload
+        return {"out": out, "t": time.perf_counter_ns()}
 
 
 class Consumer(Flow):
-    def reset(self) -> None:
-        self.start: list[int] = []
+    def step(self, inp: Any) -> np.ndarray | None:
+        t = time.perf_counter_ns()
+        if inp.t is None:
+            return None
+        return np.array([inp.t, t], dtype=np.int64)  # publish time, step start
 
-    def step(self, inp: Any) -> None:
-        self.start.append(time.perf_counter_ns())
-        return None
+
+class ProcessConsumer(Consumer):
+    """A realtime-process consumer: periodic (it never waits for an input), so it sees
+    a message at its first tick after the publish."""
+
+    realtime: Any = "process"
+    max_missed = 1_000_000  # measure, do not fault
+
+    def __init__(self, slot_bytes: int) -> None:
+        self.slot_bytes = slot_bytes
 
 
-def edge_latency(size: int, n: int) -> list[float]:
-    prod = Producer(size) @ Rate(hz=200)
-    cons = Consumer() @ Trigger("sent")
+#: the process consumer's rate (Hz): it polls, so its latency includes waiting for a tick
+PROCESS_HZ = 1000
+
+
+def edge_pipeline(
+    size: int, hz: float, mode: str = "trigger", warm: int = WARMUP
+) -> tuple[Pipeline, str, str]:
+    """A producer -> consumer pair: the producer at ``hz``; the consumer triggered by
+    each publish (``mode="trigger"``) or a 1 kHz realtime process (``"process"``).
+    Returns the pipeline and the two flow names."""
+    prod = Producer(size, warm, name="producer", log="ids") @ Rate(hz=hz)
+    if mode == "process":
+        cons: Flow = ProcessConsumer(size + 4096, name="consumer") @ Rate(hz=PROCESS_HZ)
+    elif mode == "trigger":
+        cons = Consumer(name="consumer") @ Trigger("sent")
+    else:
+        raise ValueError(f"edge_pipeline: mode must be 'trigger' or 'process', not {mode!r}")
     with Pipeline("edge") as pipe:
-        prod.then(cons, sync=Latest())
-    pipe.run(backend="trio", until=n / 200)
-    return [(b - a) / 1e3 for a, b in zip(prod.publish, cons.start, strict=False)][5:]
+        prod.then(cons, sync=Latest(), port="payload")
+        prod["t"].then(cons, sync=Latest(), port="t")
+    return pipe, prod.name, cons.name
 
 
-def channel_latency(size: int, n: int) -> list[float]:
+def edge_samples(res: Any, cons: str = "consumer", warm: int = WARMUP) -> list[float]:
+    """Latencies (us) publish -> consumer step start from a run of
+    :func:`edge_pipeline`: each message counted once, at the first consumer step that
+    consumed it; the first ``warm`` messages dropped."""
+    stamps = {m.id: m.value for m in res.messages(f"{cons}.out")}
+    seen: set[str] = set()
+    out: list[tuple[int, float]] = []
+    broken: list[int] = []
+    for r in res.steps(cons):
+        ids = r.consumed.get("payload") or []
+        if r.skipped is not None or not ids or not r.outputs or ids[0] in seen:
+            continue
+        seen.add(ids[0])
+        seq = int(ids[0].rpartition("#")[2])
+        t_ids = r.consumed.get("t") or [""]
+        if int(t_ids[0].rpartition("#")[2] or -1) != seq:
+            # "out" and "t" of one step share a tag: a snapshot holds both or neither
+            broken.append(r.tick)
+            continue
+        sent, start = (int(x) for x in stamps[r.outputs[0]])
+        out.append((seq, (start - sent) / 1e3))
+    if broken:
+        print(
+            f"  {len(broken)} consumer steps saw a payload without its publish time "
+            f"(ticks {broken[:5]}...): not counted",
+            flush=True,
+        )
+    return [lat for seq, lat in sorted(out) if seq >= warm]
+
+
+def edge_latency(
+    size: int,
+    n: int,
+    backend: str = "trio",
+    hz: float = 200,
+    mode: str = "trigger",
+    warm: int = WARMUP,
+) -> list[float]:
+    """``n`` latencies (us) of ``size`` B messages at ``hz``, after ``warm`` 8 B ones."""
+    pipe, _prod, cons = edge_pipeline(size, hz, mode, warm)
+    res = pipe.run(backend=backend, until=(n + warm) / hz)
+    return edge_samples(res, cons, warm)
+
+
+def channel_latency(size: int, n: int, hz: float = 200) -> list[float]:
+    """The baseline: a raw trio memory channel handoff of the same payload."""
     import trio
 
     payload = np.zeros(size // 8 or 1, dtype=np.float64)
@@ -79,13 +162,13 @@ def channel_latency(size: int, n: int) -> list[float]:
 
         async with trio.open_nursery() as nursery:
             nursery.start_soon(consumer)
-            for _ in range(n):
-                await trio.sleep(1 / 200)
+            for _ in range(n + WARMUP):
+                await trio.sleep(1 / hz)
                 await send.send((time.perf_counter_ns(), payload))
             await send.aclose()
 
     trio.run(main)
-    return out[5:]
+    return out[WARMUP:]
 
 
 # -- 2. realtime controller ----------------------------------------------------------------

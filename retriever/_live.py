@@ -91,6 +91,7 @@ class LiveRunner:
         max_wait: float | None = None,
         clock: Clock | None = None,
         keep: str = KEEP_DEFAULT,
+        semantics: str = "snapshot",
     ) -> None:
         require("trio", what="the trio backend", extra="trio")  # fail early, with the hint
 
@@ -101,6 +102,7 @@ class LiveRunner:
             ir,
             until=until,
             seed=seed,
+            semantics=semantics,
             on_error=on_error,
             on_event=self.on_event,
             wall_start=self._wall_start_of,
@@ -282,7 +284,10 @@ class LiveRunner:
         return DEFAULT_MAX_WAIT
 
     def _unfinished(self, rt: FlowRT, key: int) -> frozenset[str]:
-        """Input ports whose producer's stream is not final up to ``key``."""
+        """Input ports whose producer's stream is not final up to ``key`` (none under
+        ``semantics="arrival"``: a step takes whatever has arrived, never waits)."""
+        if self.engine.arrival:
+            return _NONE
         names = None
         rate_wm = self.rate_wm
         for name, prod in self.inputs[rt.index]:
@@ -732,8 +737,6 @@ def run_trio(
     ``attach(engine)`` adds itself to the engine's ``taps`` (e.g.
     :class:`retriever.log.LiveViewer`); the caller closes it."""
     trio = require("trio", what="the trio backend", extra="trio")
-    if semantics != "snapshot":
-        raise ConfigError("run: the trio backend implements semantics='snapshot' only")
     writer = None
     try:
         live = LiveRunner(
@@ -746,6 +749,7 @@ def run_trio(
             max_wait=max_wait,
             clock=clock,
             keep=keep,
+            semantics=semantics,
         )
         if viewer is not None:
             if live.procs:  # its threads would exist before the fork
