@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from hashlib import blake2b
 from typing import Any
 
 import numpy as np
@@ -39,7 +38,6 @@ from ._records import (
     Message,
     R,
     Raw,
-    RawMessage,
     StepRecord,
     key_tag,
 )
@@ -373,6 +371,7 @@ class Engine:
         self.arrival = semantics == "arrival"
         self.on_error = on_error
         self.writer = writer
+        self._log_bound: Any = None  # the writer given this run's layout (_log_bind)
         self.emit_event = on_event
         self._measured_wall_start = wall_start
         self.supervisor = SafetySupervisor()
@@ -820,50 +819,49 @@ class Engine:
         return raw[-2][R.wall_end] if len(raw) > 1 else self.start_wall
 
     def _log_step(self, rec: Raw) -> None:
-        """Log the record just appended and the messages it output."""
-        assert self.writer is not None
-        outs = rec[R.outs]
+        """Log the record just appended and the messages it output (the values are
+        encoded here, once, for the log and for their hashes; the writer thread does
+        the rest: docs/log-format.md, version 2)."""
+        w = self.writer
+        if self._log_bound is not w:
+            self._log_bind(w)
+        outs = rec[5]  # R.outs (R.flow 0, R.wall_end 8: constants on this hot path)
         values: tuple[bytes | None, ...] = ()
         if outs is not None:
-            rt = self.rt_list[rec[R.flow]]
+            rt = self.rt_list[rec[0]]
             if type(outs) is int:
                 assert rt.out_stream is not None
-                values = (_encode(rt, rt.out_stream, outs),)
+                if type(rt.out_stream.values[outs]) in _SCALAR_PACK:
+                    values = w.SCALAR  # the writer takes a scalar from the stream
+                else:
+                    values = (_encode(rt, rt.out_stream, outs),)
             else:
                 values = tuple(_encode(rt, s, i) for s, i in outs)
-        self.writer.step_raw(self._log_row, (rec, self._wall_start()), values)
+        if self._measured_wall_start is None:  # _wall_start(), inlined
+            raw = self.raw
+            ws = raw[-2][8] if len(raw) > 1 else self.start_wall
+        else:
+            ws = self._measured_wall_start(rec)
+        w.record(rec, ws, values)
 
     def write_step(self, rec: Raw) -> None:
         """Log the record just appended, not its messages (the caller logged them)."""
-        assert self.writer is not None
-        self.writer.step_raw(self._log_row, (rec, self._wall_start()))
+        w = self.writer
+        if self._log_bound is not w:
+            self._log_bind(w)
+        w.record(rec, self._wall_start(), None)
 
-    def _log_row(
-        self, raw: tuple[Raw, int], values: tuple[bytes | None, ...] | None
-    ) -> tuple[list[RawMessage], tuple[Any, ...]]:
-        """The writer thread's half of :meth:`_log_step` (``values`` None: of
-        :meth:`write_step`): the messages to log and the record as a log row, in the
-        layout of :meth:`SimTrace.record`. Reads only what never changes once appended."""
-        r, wall_start = raw
-        rt = self.rt_list[r[R.flow]]
-        outs, w1 = r[R.outs], r[R.wall_end]
-        messages: list[RawMessage] = []
-        ids: list[str] = []
-        hashes: list[str] = []
-        if outs is not None:
-            pairs = ((rt.out_stream, outs),) if type(outs) is int else outs
-            full = rt.log_full
-            for k, (s, i) in enumerate(pairs):
-                value = s.values[i]
-                ids.append(s.id(i))
-                if values is None:
-                    hashes.append(hash_value(value))
-                    continue
-                data = values[k]
-                hashes.append(_hash(value, data))
-                messages.append((s.name, i, s.keys[i], s.ts[i], w1, data if full else None))
-        row = step_row(rt, r, wall_start, ids, hashes)
-        return messages, row
+    def _log_bind(self, writer: Any) -> None:
+        """Give the log writer this run's layout (streams and flows by index)."""
+        streams = sorted(self.streams.values(), key=lambda s: s.name)
+        writer.bind(
+            streams,
+            [
+                (rt.name, rt.port_names, rt.in_streams, rt.out_stream, rt.log_full)
+                for rt in self.rt_list
+            ],
+        )
+        self._log_bound = writer
 
     def trace(self) -> Trace:
         return Trace(self.rt_list, self.raw, self.streams, self.start_wall)
@@ -901,6 +899,10 @@ def _finite(value: Any) -> bool:
     return True
 
 
+#: Scalars the log writer takes from a stream as they are (``LogWriter.SCALAR``).
+_SCALAR_PACK = frozenset({int, float, str, bool, type(None)})
+
+
 def _encode(rt: FlowRT, stream: Stream, i: int) -> bytes | None:
     """The codec bytes of output ``i`` of ``stream`` for the log and its hash; None for
     an array logged as its ID only (an array's hash does not need its encoding)."""
@@ -911,14 +913,6 @@ def _encode(rt: FlowRT, stream: Stream, i: int) -> bytes | None:
         return encode(value)
     except TypeError as e:
         raise TypeError(f"cannot log {stream.id(i)}: {e}") from e
-
-
-def _hash(value: Any, data: bytes | None) -> str:
-    """``hash_value(value)``, from ``data`` (its codec bytes) when that is how it hashes:
-    numpy values hash from their raw bytes, everything else from its encoding."""
-    if data is None or isinstance(value, np.ndarray | np.generic):
-        return hash_value(value)
-    return blake2b(data, digest_size=8).hexdigest()
 
 
 def open_log(

@@ -108,11 +108,6 @@ def is_exact_row(row: Any) -> bool:
     )
 
 
-RawMessage = tuple[str, int, int, int, int, bytes | None]
-"""A message as the runtime hands it to the log writer (``LogWriter.step_raw``): stream,
-seq, tag key, event time (ns), wall time (ns), codec bytes of the value (None: ID only)."""
-
-
 class Message:
     """One message on a stream: ``id = "<flow>.<output>#<seq>"``.
 

@@ -1,4 +1,5 @@
-"""What a Retriever field log looks like inside its MCAP container (format version 1).
+"""What a Retriever field log looks like inside its MCAP container (format version 2;
+this reader also reads version 1, which lacks the two compact batch schemas).
 
 Shared by the writer and the reader; nothing here imports ``mcap``.
 
@@ -20,6 +21,12 @@ Layout:
   MCAP message (payload: ``StepRecord.to_dict()``); schema :data:`SCHEMA_STEPS` carries
   a batch (payload ``{"fields": [...], "rows": [[...], ...]}``, row values in
   ``fields`` order, log time = the earliest tag time in the batch).
+- Version 2 adds two compact batch schemas, written by the runtime's record path
+  (``LogWriter.record``): :data:`SCHEMA_MESSAGES` on a stream's topic (many messages
+  of one stream as columns, values concatenated in ``data``) and
+  :data:`SCHEMA_STEP_ROWS` on ``/retriever/steps`` (rows that name flows and streams
+  by index into a ``layout`` carried by every batch, messages by sequence number).
+  docs/log-format.md describes both.
 - ``/retriever/faults``, ``/retriever/drops``, ``/retriever/stats``: ``Fault.to_dict()``,
   ``Drop.to_dict()``, and free-form dicts (driver statistics, counts).
 
@@ -40,8 +47,8 @@ __all__ = [
     "metadata_crc",
 ]
 
-FORMAT_VERSION = "1"
-SUPPORTED_VERSIONS = ("1",)
+FORMAT_VERSION = "2"
+SUPPORTED_VERSIONS = ("1", "2")
 
 METADATA_NAME = "retriever"
 KEY_VERSION = "format_version"
@@ -58,6 +65,9 @@ SCHEMA_STEPS = "retriever.StepRecords"
 SCHEMA_FAULT = "retriever.Fault"
 SCHEMA_DROP = "retriever.Drop"
 SCHEMA_STATS = "retriever.Stats"
+# Version 2: compact batches written by the runtime's record path (LogWriter.record).
+SCHEMA_MESSAGES = "retriever.MessageBatch"
+SCHEMA_STEP_ROWS = "retriever.StepRows"
 
 TOPIC_PREFIX = "/retriever/"
 TOPIC_STEPS = "/retriever/steps"
@@ -72,7 +82,25 @@ KIND_BY_SCHEMA = {
     SCHEMA_FAULT: "fault",
     SCHEMA_DROP: "drop",
     SCHEMA_STATS: "stats",
+    SCHEMA_MESSAGES: "messages",
+    SCHEMA_STEP_ROWS: "steprows",
 }
+
+#: Fields of a version-2 step row's record (``retriever._records.RawStep`` order).
+RECORD_FIELDS = (
+    "flow",
+    "tick",
+    "key",
+    "skipped",
+    "sels",
+    "outs",
+    "events",
+    "detail",
+    "wall_end",
+    "late",
+)
+#: Columns of a version-2 message batch, in payload order (``data`` last).
+MESSAGE_COLUMNS = ("seq", "key", "t", "wall", "size", "values", "data")
 
 
 def metadata_crc(entries: dict[str, str]) -> str:

@@ -29,13 +29,14 @@ from __future__ import annotations
 import bisect
 import builtins
 import difflib
+import hashlib
 import importlib
 import io
 import os
 import struct
 import zlib
 from collections import OrderedDict
-from collections.abc import Collection, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from functools import cached_property
 from typing import IO, Any, cast
 
@@ -44,7 +45,16 @@ import msgpack
 from .. import _codec
 from .._errors import LogError, LogVersionError
 from .._optional import require
-from .._records import MICRO_MAX, Drop, Fault, Message, StepRecord, is_exact_row, tag_key
+from .._records import (
+    MICRO_BITS,
+    MICRO_MAX,
+    Drop,
+    Fault,
+    Message,
+    StepRecord,
+    is_exact_row,
+    tag_key,
+)
 from . import _format as fmt
 from ._deps import LogUnavailableError, require_mcap
 
@@ -114,7 +124,9 @@ class LoggedMessage(Message):
 # them never re-reads chunks full of camera frames.
 # message: (tag_key, stream, seq, t_ns, wall_ns, logged, seg, start, end)
 # step:    (tag_key, flow, seg, start, end, row)    row -1: one record per MCAP message
-_Msg = tuple[int, str, int, int, int, bool, int, int, int]
+# (tag key, stream, seq, t_ns, wall, logged, seg, a, b, raw): raw when (seg, a, b) holds
+# the value's codec bytes alone rather than a version-1 envelope.
+_Msg = tuple[int, str, int, int, int, bool, int, int, int, bool]
 _Step = tuple[int, str, int, int, int, int]
 
 
@@ -574,9 +586,14 @@ class _Scan:
                 raise ValueError(f"message envelope does not match channel {topic!r}")
             if tag[0] != log_time:
                 raise ValueError("message log time is not its tag time")
+            raw = False
             if value is not None and len(payload) <= _INLINE:
                 seg, a, b = self._keep(value)  # the encoded value alone: no envelope to parse
-            self.messages.append((key, topic, seq, t_ns, pub, value is not None, seg, a, b))
+                raw = True
+            self.messages.append((key, topic, seq, t_ns, pub, value is not None, seg, a, b, raw))
+            return
+        if kind == "messages":
+            self._message_batch(topic, log_time, payload, seg, a)
             return
         d = _decode(payload)
         if kind == "step":
@@ -594,6 +611,13 @@ class _Scan:
                 self.steps.append((_tag_key(row[ti]), row[fi], seg, a, b, i))
             if fields == _STEP_FIELDS and all(map(is_exact_row, rows)):
                 self.exact_batches.add((seg, a))
+        elif kind == "steprows":
+            flows, _, cols = _v2_columns(d)
+            seg, a, b = self._keep(payload)
+            for i, (fi, key) in enumerate(zip(cols["flow"], cols["key"], strict=True)):
+                if not (_is_int(fi) and 0 <= fi < len(flows)):
+                    raise ValueError(f"step row {i}: bad flow index {fi!r}")
+                self.steps.append((key, flows[fi][0], seg, a, b, i))
         elif kind == "fault":
             self.faults.append((_tag_key(d["tag"]), len(self.faults), Fault.from_dict(d)))
         elif kind == "drop":
@@ -602,6 +626,64 @@ class _Scan:
             if not isinstance(d, dict):
                 raise ValueError("stats record is not a dict")
             self.stats.append((log_time, len(self.stats), bytes(payload)))
+
+    def _message_batch(self, topic: str, log_time: int, payload: Buffer, seg: int, at: int) -> None:
+        """A version-2 message batch: one entry per message, each value's bytes kept
+        inline when small, else located in the chunk (or file) for reading later."""
+        cols, data_at, data_len = _columns(payload)
+        seqs = _int_col(cols["seq"], "Q")
+        keys = _key_col(cols["key"])
+        ts, walls = _int_col(cols["t"], "Q"), _int_col(cols["wall"], "Q")
+        sizes = _int_col(cols["size"], "q")
+        scalars = cols["values"]
+        if type(scalars) is not list:
+            raise ValueError(f"message batch on {topic!r}: its values are not an array")
+        k = 0
+        n = len(seqs)
+        if not n or any(len(c) != n for c in (keys, ts, walls, sizes)):
+            raise ValueError(f"message batch on {topic!r} has columns of different lengths")
+        if not all(map(_is_int, (*seqs, *keys, *ts, *walls, *sizes))):
+            raise ValueError(f"message batch on {topic!r} holds a non-integer column value")
+        if keys[0] >> MICRO_BITS != log_time:
+            raise ValueError("message batch log time is not its first tag time")
+        mv = memoryview(payload)
+        off = data_at
+        e: _Msg
+        for j in range(n):
+            key, size = keys[j], sizes[j]
+            if key < 0:
+                raise ValueError(f"bad tag key {key!r}")
+            if size == _IN_VALUES:  # a scalar as itself: its codec bytes are plain msgpack
+                if k >= len(scalars):
+                    raise ValueError(f"message batch on {topic!r}: too few values")
+                s2, a2, b2 = self._keep(_pack_plain(scalars[k]))
+                k += 1
+                e = (key, topic, seqs[j], ts[j], walls[j], True, s2, a2, b2, True)
+            elif size < 0:
+                e = (key, topic, seqs[j], ts[j], walls[j], False, -1, 0, 0, True)
+            else:
+                if off + size > data_at + data_len:
+                    raise ValueError(f"message batch on {topic!r}: sizes exceed its data")
+                if size <= _INLINE or seg == -2:
+                    s2, a2, b2 = self._keep(mv[off : off + size])
+                    e = (key, topic, seqs[j], ts[j], walls[j], True, s2, a2, b2, True)
+                else:
+                    e = (
+                        key,
+                        topic,
+                        seqs[j],
+                        ts[j],
+                        walls[j],
+                        True,
+                        seg,
+                        at + off,
+                        at + off + size,
+                        True,
+                    )
+                off += size
+            self.messages.append(e)
+        if off != data_at + data_len or k != len(scalars):
+            raise ValueError(f"message batch on {topic!r}: sizes do not add up to its data")
 
     def _keep(self, payload: Buffer) -> tuple[int, int, int]:
         self.inline.append(bytes(payload))
@@ -706,7 +788,11 @@ class LogReader:
         self._drops = [d for *_, d in sorted(scan.drops, key=lambda e: e[:2])]
         self._stats = [p for *_, p in sorted(scan.stats, key=lambda e: e[:2])]
         self._streams = sorted(
-            {kind_topic[1] for kind_topic in scan.kinds.values() if kind_topic[0] == "message"}
+            {
+                kind_topic[1]
+                for kind_topic in scan.kinds.values()
+                if kind_topic[0] in ("message", "messages")
+            }
         )
         self._by_id: dict[str, _Msg] | None = None
         self._closed = False
@@ -877,11 +963,32 @@ class LogReader:
         batch = self._batch_cache.get(key)
         if batch is None:
             raw = self._decode(seg, a, b)
-            batch = (raw["fields"], raw["rows"], key in self._exact_batches)
+            if "layout" in raw:  # version 2: rows by index, made exact rows here
+                try:
+                    rows = _v2_rows(raw, self._hash_of)
+                except (LookupError, TypeError, ValueError) as e:
+                    raise LogError(f"{self._name}: malformed step rows: {e}") from e
+                batch = (_STEP_FIELDS, rows, True)
+            else:
+                batch = (raw["fields"], raw["rows"], key in self._exact_batches)
             self._batch_cache[key] = batch
             if len(self._batch_cache) > 8:
                 self._batch_cache.popitem(last=False)
         return batch
+
+    def _hash_of(self, mid: str) -> str:
+        """The output hash of message ``mid`` from its logged bytes (``hash_value``
+        of a value that is not a numpy array is the blake2b-64 of its codec bytes)."""
+        if self._by_id is None:
+            self._by_id = {f"{e[1]}#{e[2]}": e for e in self._msgs}
+        e = self._by_id.get(mid)
+        if e is None or not e[5]:
+            raise ValueError(f"the hash of output {mid} is left to its value, which is not logged")
+        payload = self._payload(e[6], e[7], e[8])
+        data = payload if e[9] else _envelope(payload)[1]
+        if data is None:
+            raise ValueError(f"output {mid} has no value to hash")
+        return hashlib.blake2b(data, digest_size=8).hexdigest()
 
     def _step(self, seg: int, a: int, b: int, row: int) -> StepRecord:
         d: Any
@@ -922,12 +1029,12 @@ class LogReader:
             yield rec.to_row()
 
     def _message(self, e: _Msg, values: bool) -> LoggedMessage:
-        key, stream, seq, t_ns, wall, logged, seg, a, b = e
+        key, stream, seq, t_ns, wall, logged, seg, a, b, bare = e
         value = None
         if values and logged:
             payload = self._payload(seg, a, b)
             try:
-                raw = payload if seg == -2 else _envelope(payload)[1]
+                raw = payload if bare else _envelope(payload)[1]
                 if raw is None:
                     raise ValueError("the value recorded at open is missing")
                 value = _decode(raw)
@@ -939,6 +1046,219 @@ class LogReader:
 
 
 _STEP_FIELDS = list(StepRecord.FIELDS)
+
+
+_IN_VALUES = -2  # a version-2 message batch's size of a value in its values array
+
+
+def _pack_plain(value: Any) -> bytes:
+    """The codec bytes of a scalar from a batch's values array (plain msgpack)."""
+    if type(value) not in (int, float, str, bool, type(None)):
+        raise ValueError(f"a message batch's values array holds {type(value).__name__}")
+    return msgpack.packb(value, use_bin_type=True)  # type: ignore[no-any-return]
+
+
+def _columns(payload: Buffer) -> tuple[dict[str, Any], int, int]:
+    """A version-2 message batch's columns, and where its ``data`` bytes start and how
+    many there are (the data is not copied)."""
+    mv = memoryview(payload)
+    for prefix in (min(len(mv), 1 << 16), len(mv)):
+        u = msgpack.Unpacker(raw=False)
+        u.feed(mv[:prefix])
+        try:
+            if u.read_map_header() != len(fmt.MESSAGE_COLUMNS):
+                raise ValueError("message batch is not a map of its columns")
+            cols: dict[str, Any] = {}
+            for name in fmt.MESSAGE_COLUMNS[:-1]:
+                if u.unpack() != name:
+                    raise ValueError("message batch columns are not in the version-2 order")
+                col = u.unpack()
+                if type(col) not in (list, bytes):
+                    raise ValueError(f"message batch column {name!r} is not an array")
+                cols[name] = col
+            if u.unpack() != "data":
+                raise ValueError("message batch lacks its data")
+            at = u.tell()
+        except msgpack.OutOfData:
+            continue
+        hdr = {0xC4: 2, 0xC5: 3, 0xC6: 5}.get(mv[at]) if at < len(mv) else None
+        if hdr is None:
+            raise ValueError("message batch data is not bytes")
+        size = int.from_bytes(mv[at + 1 : at + hdr], "big")
+        if at + hdr + size != len(mv):
+            raise ValueError("message batch data does not end the payload")
+        return cols, at + hdr, size
+    raise ValueError("message batch is cut short")
+
+
+def _int_col(col: Any, code: str) -> list[Any]:
+    """A version-2 integer column: little-endian 64-bit values (``code`` "Q"/"q") as
+    bytes, or an array of the values."""
+    if type(col) is bytes:
+        if len(col) % 8:
+            raise ValueError("an integer column is not a whole number of 64-bit values")
+        return list(struct.unpack(f"<{len(col) // 8}{code}", col))
+    if type(col) is list:
+        return col
+    raise ValueError(f"bad column {col!r:.80}")
+
+
+def _key_col(col: Any) -> list[int]:
+    """A version-2 tag-key column: uint64 keys as bytes, or an array of [t_ns, m]."""
+    if type(col) is list:
+        return [_tag_key(tag) for tag in col]
+    return _int_col(col, "Q")
+
+
+_V2_COLUMNS = (
+    "flow",
+    "tick",
+    "key",
+    "skipped",
+    "sels",
+    "outs",
+    "events",
+    "detail",
+    "wall_end",
+    "late",
+    "wall_start",
+    "hashes",
+)
+
+
+def _v2_columns(d: Any) -> tuple[list[Any], int, dict[str, list[Any]]]:
+    """A version-2 step batch, checked: its layout's flows, its row count and its
+    columns as lists of ``n`` values (None columns as lists of None). ValueError
+    otherwise."""
+    if not isinstance(d, dict) or list(d.get("fields") or ()) != list(fmt.RECORD_FIELDS):
+        raise ValueError("step rows without the version-2 record fields")
+    layout, n = d.get("layout"), d.get("n")
+    if not isinstance(layout, dict) or not _is_int(n) or n < 0:
+        raise ValueError("step rows without a layout or a row count")
+    if sorted(d) != sorted(("layout", "fields", "n", *_V2_COLUMNS)):
+        raise ValueError(f"step rows with columns {sorted(d)}")
+    streams, flows = layout.get("streams"), layout.get("flows")
+    if type(streams) is not list or not all(type(x) is str for x in streams):
+        raise ValueError("step rows layout: bad stream names")
+    if type(flows) is not list:
+        raise ValueError("step rows layout: bad flows")
+    ns = len(streams)
+    for f in flows:
+        ok = (
+            type(f) is list
+            and len(f) == 4
+            and type(f[0]) is str
+            and type(f[1]) is list
+            and type(f[2]) is list
+            and len(f[1]) == len(f[2])
+            and all(type(p) is str for p in f[1])
+            and all(_is_int(i) and 0 <= i < ns for i in f[2])
+            and (f[3] is None or (_is_int(f[3]) and 0 <= f[3] < ns))
+        )
+        if not ok:
+            raise ValueError(f"step rows layout: bad flow entry {f!r}")
+    cols: dict[str, list[Any]] = {}
+    for name in _V2_COLUMNS:
+        col = d[name]
+        if name == "key":
+            col = _key_col(col)
+        elif name in ("flow", "tick", "outs", "wall_end", "wall_start"):
+            col = _int_col(col, "Q")
+        elif col is None and name in ("skipped", "events", "detail", "late", "hashes"):
+            col = [None] * n
+        elif type(col) is not list:
+            raise ValueError(f"step rows column {name!r} is not an array")
+        if len(col) != n:
+            raise ValueError(f"step rows column {name!r} has {len(col)} values, not {n}")
+        cols[name] = col
+    return flows, n, cols
+
+
+def _v2_ids(prefix: str, sel: Any) -> list[str]:
+    if sel is None:
+        return []
+    if type(sel) is int:
+        return [f"{prefix}{sel}"]
+    if type(sel) is dict:
+        a, b = sel["range"]
+        if not (_is_int(a) and _is_int(b)):
+            raise ValueError(f"bad range selection {sel!r}")
+        return [f"{prefix}{i}" for i in range(a, b)]
+    if type(sel) is list and all(type(i) is int for i in sel):
+        return [f"{prefix}{i}" for i in sel]
+    raise ValueError(f"bad selection {sel!r}")
+
+
+def _str_list(x: Any, what: str) -> list[str]:
+    if x is None:
+        return []
+    if type(x) is list and all(type(v) is str for v in x):
+        return x
+    raise ValueError(f"bad {what} {x!r}")
+
+
+def _v2_rows(d: dict[str, Any], hash_of: Callable[[str], str]) -> list[list[Any]]:
+    """A version-2 step batch as exact version-1 rows (``StepRow`` order, IDs as
+    strings, hashes as hex; ``hash_of(id)`` gives an output's hash the row leaves to
+    the logged value). Raises ValueError/TypeError/LookupError if malformed."""
+    flows, n, c = _v2_columns(d)
+    prefixes = [f"{name}#" for name in d["layout"]["streams"]]
+    out: list[list[Any]] = []
+    for j in range(n):
+        name, ports, ins, o = flows[c["flow"][j]]
+        sels, outs, hashes = c["sels"][j], c["outs"][j], c["hashes"][j]
+        if type(sels) is not list or len(sels) != len(ports):
+            raise ValueError(f"step of {name!r}: {len(ports)} ports but selections {sels!r}")
+        consumed = {
+            p: _v2_ids(prefixes[si], sel) for p, si, sel in zip(ports, ins, sels, strict=True)
+        }
+        if outs is None:
+            ids: list[str] = []
+        elif _is_int(outs):
+            if o is None:
+                raise ValueError(f"step of {name!r}: an output index but no out stream")
+            ids = [f"{prefixes[o]}{outs}"]
+        else:
+            ids = [f"{prefixes[si]}{i}" for si, i in outs]
+        if hashes is None:
+            hashes = [None] * len(ids)
+        elif type(hashes) is not list or len(hashes) != len(ids):
+            raise ValueError(f"step of {name!r}: {len(ids)} outputs but hashes {hashes!r}")
+        hexes: list[str] = []
+        for h, mid in zip(hashes, ids, strict=True):
+            if h is None:
+                hexes.append(hash_of(mid))
+            elif type(h) is bytes and len(h) == 8:
+                hexes.append(h.hex())
+            else:
+                raise ValueError(f"step of {name!r}: bad output hash {h!r}")
+        tick, key, skipped, detail = c["tick"][j], c["key"][j], c["skipped"][j], c["detail"][j]
+        ws, we = c["wall_start"][j], c["wall_end"][j]
+        if not (
+            _is_int(tick)
+            and _is_int(ws)
+            and _is_int(we)
+            and (skipped is None or type(skipped) is str)
+            and (detail is None or type(detail) is dict)
+        ):
+            raise ValueError(f"step of {name!r}: bad field types")
+        out.append(
+            [
+                name,
+                tick,
+                [key >> MICRO_BITS, key & MICRO_MAX],
+                consumed,
+                ids,
+                hexes,
+                skipped,
+                _str_list(c["late"][j], "late ports"),
+                ws,
+                we,
+                _str_list(c["events"][j], "events"),
+                detail,
+            ]
+        )
+    return out
 
 
 def _flow_filter(flow: str | Collection[str] | None) -> Collection[str] | None:

@@ -27,25 +27,28 @@ thread: do not mutate them after logging.
 from __future__ import annotations
 
 import collections
+import hashlib
 import importlib.metadata
 import json
 import math
 import os
 import platform
 import stat
+import struct
 import sys
 import threading
 import weakref
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import IO, Any
 
 import msgpack
+import numpy as np
 
 from .. import _codec
 from .._errors import ConfigError, LogError
 from .._osclock import monotonic_ns
-from .._records import MICRO_BITS, MICRO_MAX, Drop, Fault, Message, RawMessage, StepRecord
+from .._records import MICRO_BITS, MICRO_MAX, Drop, Fault, Message, StepRecord
 from . import _format as fmt
 from ._deps import require_mcap
 
@@ -58,8 +61,19 @@ _BIG = 4096  # message values at least this large count against max_pending_byte
 _DRAIN = 0.02  # seconds between the writer thread's passes over the queue
 _U64 = 1 << 64
 
+_SCALARS = frozenset({int, float, str, bool, bytes, type(None)})
+_blake2b = hashlib.blake2b
+_INT_MIN, _UINT_MAX = -(1 << 63), (1 << 64) - 1  # the ints msgpack writes
+_IN_VALUES = -2  # a message batch's size for a value in its values array
+
+#: ``LogWriter.record``'s ``values`` for a step whose one output is a scalar (int, float,
+#: str, bool, None): the writer takes it from the stream as it is.
+SCALAR: Any = object()
+_MSG_BATCH_BYTES = 64 << 10  # a stream's message batch is written once its values reach this
+_RECORD_BATCH = 256  # rows per version-2 step batch (LogWriter.record)
+
 # Queue item kinds (first tuple element).
-_MSG, _STEP, _RAW, _FAULT, _DROP, _STATS = range(6)
+_MSG, _STEP, _REC, _FAULT, _DROP, _STATS = range(6)
 _STOP = object()
 
 
@@ -163,6 +177,19 @@ class _Sink:
         self._rows: list[Sequence[Any]] = []
         self._batches = 0
         self._packer = msgpack.Packer(use_bin_type=True)
+        # Version-2 record path (bind / record): see LogWriter.record.
+        self._layout: bytes | None = None
+        self._streams: list[Any] = []
+        self._stream_index: dict[int, int] = {}
+        self._flows: list[tuple[int | None, bool]] = []
+        self._cols: list[_Columns | None] = []
+        self._col_order: list[int] = []  # streams with pending messages, first come first
+        self._recs: list[tuple[Any, ...]] = []
+        self._wss: list[int] = []
+        self._hashes: list[Any] = []
+        self._any_hash = False  # some pending row stores an output hash
+        self._rec_batch = max(step_batch, _RECORD_BATCH) if step_batch > 1 else 1
+        self._row_packer = msgpack.Packer(use_bin_type=True, default=self._row_default)
         self._dirty = False
         self.records = 0
         self.records_flushed = 0
@@ -187,10 +214,10 @@ class _Sink:
         self.flush()  # the header is on disk before the first record
 
     def _channel(self, topic: str, schema: str) -> int:
-        ch = self._channels.get(topic)
+        ch = self._channels.get(topic if schema == fmt.SCHEMA_MESSAGE else f"{schema}:{topic}")
         if ch is None:
             ch = self._w.register_channel(topic, fmt.MESSAGE_ENCODING, self._schemas[schema])
-            self._channels[topic] = ch
+            self._channels[topic if schema == fmt.SCHEMA_MESSAGE else f"{schema}:{topic}"] = ch
         return ch
 
     def _add(
@@ -216,15 +243,8 @@ class _Sink:
         kind = item[0]
         if kind == _MSG:
             self._message(*item[1:])
-        elif kind == _RAW:
-            _, convert, raw, values = item
-            try:
-                messages, row = convert(raw, values)
-            except Exception as e:
-                raise _RecordError(f"cannot convert a step record: {e}") from e
-            for m in messages:
-                self._message(*m)
-            self._row(row)
+        elif kind == _REC:
+            self._record(item[1], item[2], item[3])
         elif kind == _STEP:
             rec = item[1]
             t, m = rec.tag
@@ -295,6 +315,239 @@ class _Sink:
         if len(self._rows) >= self._step_batch:
             self._emit_steps()
 
+    # -- version-2 record path ------------------------------------------------------
+
+    def bind(self, streams: Sequence[Any], flows: Sequence[tuple[Any, ...]]) -> None:
+        """The run's layout: ``streams`` (objects with ``name``, ``keys``, ``ts``,
+        ``values``), and per flow index ``(name, port names, input stream per port,
+        out stream or None, log values in full)``, streams given as objects of
+        ``streams``."""
+        index = {id(st): i for i, st in enumerate(streams)}
+        self._streams = list(streams)
+        self._stream_index = index
+        self._flows = [(None if out is None else index[id(out)], full) for *_, out, full in flows]
+        self._cols = [None] * len(streams)
+        layout = {
+            "streams": [st.name for st in streams],
+            "flows": [
+                [
+                    name,
+                    list(ports),
+                    [index[id(st)] for st in ins],
+                    None if out is None else index[id(out)],
+                ]
+                for name, ports, ins, out, _ in flows
+            ],
+        }
+        self._layout = (
+            b"\x8f"  # a map of 15 entries: layout, fields, n and 12 columns
+            + self._packer.pack("layout")
+            + self._packer.pack(layout)
+            + self._packer.pack("fields")
+            + self._packer.pack(list(fmt.RECORD_FIELDS))
+            + self._packer.pack("n")
+        )
+
+    def _row_default(self, obj: Any) -> Any:
+        """msgpack's hook for the two non-plain things a record holds: a stream in
+        ``outs`` (written as its index) and a ``range`` selection (``{"range": [a, b]}``)."""
+        if type(obj) is range and obj.step == 1:
+            return {"range": [obj.start, obj.stop]}
+        i = self._stream_index.get(id(obj))
+        if i is not None:
+            return i
+        if isinstance(obj, range):
+            return list(obj)
+        raise TypeError(f"cannot serialize {type(obj).__qualname__} in a step record")
+
+    def _record(self, rec: tuple[Any, ...], wall_start: int, values: Any) -> None:
+        self._recs.append(rec)
+        self._wss.append(wall_start)
+        outs = rec[5]
+        if outs is None:
+            self._hashes.append(None)
+        elif type(outs) is int:
+            sidx, full = self._flows[rec[0]]
+            assert sidx is not None
+            if values is SCALAR:
+                st = self._streams[sidx]
+                v = st.values[outs]
+                if full and (type(v) is not int or _INT_MIN <= v <= _UINT_MAX):
+                    # The common case: the value goes as itself into the batch's values
+                    # array; its hash is the reader's to compute from it.
+                    cols = self._cols[sidx]
+                    if cols is None:
+                        cols = self._cols[sidx] = _Columns()
+                        self._col_order.append(sidx)
+                    cols.rows.append((outs, st.keys[outs], st.ts[outs], rec[8], _IN_VALUES))
+                    cols.values.append(v)
+                    self._hashes.append(None)
+                    if len(self._recs) >= self._rec_batch:
+                        self._emit_records()
+                    return
+                try:
+                    values = (_codec.encode(v),)
+                except TypeError as e:
+                    self._recs.pop()
+                    self._wss.pop()
+                    raise _RecordError(f"cannot log {st.name}#{outs}: {e}") from e
+            h = self._out(sidx, outs, rec[8], values, 0, full)
+            if h is None:
+                self._hashes.append(None)
+            else:
+                self._hashes.append((h,))
+                self._any_hash = True
+        else:
+            index = self._stream_index
+            full = self._flows[rec[0]][1]
+            hashes = [
+                self._out(index[id(st)], i, rec[8], values, k, full)
+                for k, (st, i) in enumerate(outs)
+            ]
+            self._hashes.append(hashes)
+            self._any_hash = self._any_hash or any(h is not None for h in hashes)
+        if len(self._recs) >= self._rec_batch:
+            self._emit_records()
+
+    def _out(self, sidx: int, i: int, wall: int, values: Any, k: int, full: bool) -> bytes | None:
+        """Output ``k`` of a step (message ``i`` of stream ``sidx``): its message queued
+        in its stream's batch (unless ``values`` is None: the caller logged it), and its
+        hash (8 bytes, as ``_codec.hash_value``) — None when it is the blake2b of the
+        value bytes the log holds, which the reader computes from them."""
+        st = self._streams[sidx]
+        if values is None:
+            return bytes.fromhex(_codec.hash_value(st.values[i]))
+        data = values[k]
+        cols = self._cols[sidx]
+        if cols is None:
+            cols = self._cols[sidx] = _Columns()
+            self._col_order.append(sidx)
+        value = st.values[i]
+        t = type(value)
+        if full and data is not None:
+            cols.rows.append((i, st.keys[i], st.ts[i], wall, len(data)))
+            cols.data.append(data)
+            cols.nbytes += len(data)
+            if cols.nbytes >= _MSG_BATCH_BYTES:
+                self._emit_messages(sidx)
+            if t in _SCALARS or not (t is np.ndarray or isinstance(value, np.generic)):
+                return None  # hash_value hashes the codec bytes, which the log holds
+            return bytes.fromhex(_codec.hash_value(value))
+        cols.rows.append((i, st.keys[i], st.ts[i], wall, -1))
+        if data is not None and (
+            t in _SCALARS or not (t is np.ndarray or isinstance(value, np.generic))
+        ):
+            return _blake2b(data, digest_size=8).digest()
+        return bytes.fromhex(_codec.hash_value(value))
+
+    def _emit_messages(self, sidx: int) -> None:
+        cols = self._cols[sidx]
+        if cols is None:
+            return
+        self._cols[sidx] = None
+        self._col_order.remove(sidx)
+        seq, key, t, wall, size = zip(*cols.rows, strict=True)
+        p = self._packer
+        data = b"".join(
+            (
+                b"\x87",
+                p.pack("seq"),
+                _ints(p, seq, "Q"),
+                p.pack("key"),
+                _keys(p, key),
+                p.pack("t"),
+                _ints(p, t, "Q"),
+                p.pack("wall"),
+                _ints(p, wall, "Q"),
+                p.pack("size"),
+                _ints(p, size, "q"),
+                p.pack("values"),
+                p.pack(cols.values),
+                p.pack("data"),
+                p.pack(b"".join(cols.data)),
+            )
+        )
+        n = len(seq)
+        ch = self._channel(self._streams[sidx].name, fmt.SCHEMA_MESSAGES)
+        self._w.add_message(
+            ch,
+            log_time=key[0] >> MICRO_BITS,
+            data=data,
+            publish_time=wall[0],
+            sequence=seq[0] & 0xFFFFFFFF,
+        )
+        self.payload_bytes += len(data)
+        self.records += n
+        self.counts["messages"] += n
+        self._dirty = True
+
+    def _emit_records(self) -> None:
+        """Write the pending messages of every stream, then the pending step rows (a
+        message is in the file before the row of the step that output it)."""
+        while self._col_order:
+            self._emit_messages(self._col_order[0])
+        recs = self._recs
+        if not recs:
+            return
+        wss, hashes, any_hash = self._wss, self._hashes, self._any_hash
+        self._recs, self._wss, self._hashes, self._any_hash = [], [], [], False
+        assert self._layout is not None
+        try:
+            body = self._pack_rows(recs, wss, hashes, any_hash)
+        except Exception as e:
+            ok = [self._row_packable(r, h) for r, h in zip(recs, hashes, strict=True)]
+            bad = recs[ok.index(False)] if False in ok else recs[0]
+            if any(ok):
+                for r, w, h, good in zip(recs, wss, hashes, ok, strict=True):
+                    if good:
+                        self._recs.append(r)
+                        self._wss.append(w)
+                        self._hashes.append(h)
+                self._any_hash = True
+                self._emit_records()
+            raise _RecordError(
+                f"cannot serialize the step record of flow index {bad[0]} tick {bad[1]}: {e}",
+                dropped=ok.count(False) or len(recs),
+            ) from e
+        data = self._layout + body
+        log_time = min(r[2] for r in recs) >> MICRO_BITS
+        wall = min(wss)
+        seq = self._batches
+        self._add(
+            "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEP_ROWS, log_time, wall, seq, data, len(recs)
+        )
+        self._batches = (self._batches + 1) & 0xFFFFFFFF
+
+    def _pack_rows(
+        self, recs: list[tuple[Any, ...]], wss: list[int], hashes: list[Any], any_hash: bool
+    ) -> bytes:
+        """The columns of a version-2 step batch (after its layout; docs/log-format.md)."""
+        p = self._row_packer
+        n = len(recs)
+        flow, tick, key, skipped, sels, outs, events, detail, wall_end, late = zip(
+            *recs, strict=True
+        )
+        parts = [p.pack(n)]
+        parts += (p.pack("flow"), _ints(p, flow, "Q"), p.pack("tick"), _ints(p, tick, "Q"))
+        parts += (p.pack("key"), _keys(p, key))
+        parts += (p.pack("skipped"), p.pack(None if skipped.count(None) == n else skipped))
+        parts += (p.pack("sels"), p.pack(sels))
+        parts += (p.pack("outs"), _ints(p, outs, "Q"))
+        for name, col in (("events", events), ("detail", detail)):
+            parts += (p.pack(name), p.pack(None if col.count(None) == n else col))
+        parts += (p.pack("wall_end"), _ints(p, wall_end, "Q"))
+        parts += (p.pack("late"), p.pack(None if late.count(None) == n else late))
+        parts += (p.pack("wall_start"), _ints(p, wss, "Q"))
+        parts += (p.pack("hashes"), p.pack(hashes if any_hash else None))
+        return b"".join(parts)
+
+    def _row_packable(self, rec: tuple[Any, ...], hashes: Any) -> bool:
+        try:
+            self._row_packer.pack((rec, hashes))
+        except Exception:
+            return False
+        return True
+
     def _emit_steps(self) -> None:
         rows = self._rows
         if not rows:
@@ -320,6 +573,7 @@ class _Sink:
         self._batches = (self._batches + 1) & 0xFFFFFFFF
 
     def flush(self) -> None:
+        self._emit_records()
         self._emit_steps()
         if not self._dirty:
             return
@@ -332,6 +586,7 @@ class _Sink:
         self.file_bytes = self._stream.tell()
 
     def finish(self) -> None:
+        self._emit_records()
         self._emit_steps()
         self._w.finish()
         self._stream.flush()
@@ -340,6 +595,41 @@ class _Sink:
         self.flushes += 1
         self.records_flushed = self.records
         self.file_bytes = self._stream.tell()
+
+
+class _Columns:
+    """The pending messages of one stream (a version-2 message batch): rows of (seq,
+    tag key, t_ns, wall_ns, size: bytes in ``data``, -1 not logged, -2 in ``values``),
+    the scalar values and the other values' codec bytes."""
+
+    __slots__ = ("data", "nbytes", "rows", "values")
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, int, int, int, int]] = []
+        self.values: list[Any] = []  # scalars written as themselves (size _IN_VALUES)
+        self.data: list[bytes] = []
+        self.nbytes = 0
+
+
+def _ints(p: Any, col: Sequence[Any], code: str) -> bytes:
+    """A column of integers as msgpack bytes of little-endian 64-bit values (``code``
+    ``"Q"`` unsigned, ``"q"`` signed), or as a msgpack array of the values when one does
+    not fit (None, a list, a larger int)."""
+    try:
+        data = struct.pack(f"<{len(col)}{code}", *col)
+    except (struct.error, TypeError):
+        return bytes(p.pack(col))
+    return bytes(p.pack(data))
+
+
+def _keys(p: Any, col: Sequence[int]) -> bytes:
+    """A column of tag keys: bytes of uint64 keys, or (a tag time past 2**44 ns, about
+    4.9 hours, makes keys wider than 64 bits) a msgpack array of ``[t_ns, m]`` pairs."""
+    try:
+        data = struct.pack(f"<{len(col)}Q", *col)
+    except struct.error:
+        return bytes(p.pack([[k >> MICRO_BITS, k & MICRO_MAX] for k in col]))
+    return bytes(p.pack(data))
 
 
 def _values_size(values: tuple[bytes | None, ...]) -> int:
@@ -355,8 +645,8 @@ def _size(item: Any) -> int:
     kind = item[0]
     if kind == _MSG:
         return len(item[6]) if item[6] is not None else 0
-    if kind == _RAW and item[3]:
-        return _values_size(item[3])
+    if kind == _REC:
+        return item[4]
     return 0
 
 
@@ -566,8 +856,20 @@ class _Core:
                 self.do_flush()
                 item.done.set()
                 continue
-            self.process(item)
-            self._release(item)
+            if item[0] == _REC and self.error is None:
+                try:  # the common case, without process()'s indirection
+                    self.sink._record(item[1], item[2], item[3])
+                except _RecordError as e:
+                    self.dropped += e.dropped
+                    self.fail(e, io=False)
+                except Exception as e:
+                    self.dropped += 1
+                    self.fail(e, io=True)
+                if item[4] >= _BIG:
+                    self._release(item)
+            else:
+                self.process(item)
+                self._release(item)
             n += 1
             if n % 512 == 0 and _io_now() >= self.deadline:
                 self.do_flush()  # a long backlog still gets flushed on time
@@ -630,6 +932,8 @@ class LogWriter:
 
     See the module docstring for guarantees and ownership of logged objects.
     """
+
+    SCALAR = SCALAR  # see record()
 
     def __init__(
         self,
@@ -695,6 +999,7 @@ class LogWriter:
                 owned.close()
             raise
         self.compression = compression
+        self._bound = False
         self._core = _Core(
             sink,
             owned,
@@ -747,25 +1052,49 @@ class LogWriter:
             len(value) if value is not None else 0,
         )
 
-    def step_raw(
-        self,
-        convert: Callable[[Any, Any], tuple[Sequence[RawMessage], Sequence[Any]]],
-        raw: Any,
-        values: tuple[bytes | None, ...] | None = None,
-    ) -> None:
-        """Log one step record, and the messages it output, from the caller's own layout.
+    def bind(self, streams: Sequence[Any], flows: Sequence[tuple[Any, ...]]) -> None:
+        """Declare the run's layout for :meth:`record` (once, before the first record).
 
-        ``convert(raw, values)`` runs on the writer thread and returns ``(messages,
-        row)``: the messages to log first, as ``(stream, seq, tag key, t_ns, wall_ns,
-        value)`` tuples (``value``: codec bytes, or None for the ID only), and the record
-        as a row in ``StepRecord.FIELDS`` order with the tag as ``[t_ns, m]``. ``values``
-        are the messages' codec bytes, encoded by the caller in its thread (they count
-        against ``max_pending_bytes``). ``raw`` must not change after the call. The sim
-        backend logs this way: no ``StepRecord`` or ``Message`` per step, and each value
-        encoded once for its hash and the log. A failing ``convert`` is reported like an
-        unserializable step record.
+        ``streams``: the run's message streams (objects with ``name`` and the columns
+        ``keys``, ``ts``, ``values``, indexed by sequence number). ``flows``: per flow
+        index, ``(name, port names, the stream each port reads, the "out" stream or
+        None, whether values are logged in full)``; streams as objects of ``streams``.
+        Every step batch carries this layout, so each batch reads on its own.
         """
-        self._core.submit((_RAW, convert, raw, values), _values_size(values) if values else 0)
+        self._core.check()
+        with self._core.lock:
+            self._core.sink.bind(streams, flows)
+        self._bound = True
+
+    def record(
+        self, rec: tuple[Any, ...], wall_start: int, values: tuple[bytes | None, ...] | None
+    ) -> None:
+        """Log one step record in the runtime's own layout (``RawStep`` field order), and
+        the messages it output (format version 2: compact rows, messages batched per
+        stream). ``values``: the outputs' codec bytes in ``outs`` order, encoded by the
+        caller (None for an ID-only array), or :data:`SCALAR` (``LogWriter.SCALAR``)
+        for a step whose one output is an int, float, str, bool or None, which the
+        writer takes from the stream; ``values=None`` logs the record only (the
+        caller logged its messages with :meth:`message`). The record and the streams
+        it points into must not change after the call (they are append-only). Needs
+        :meth:`bind` first."""
+        if not self._bound:
+            raise ValueError("LogWriter.record: call bind() with the run's layout first")
+        if not values or values is SCALAR:
+            size = 0
+        elif len(values) == 1:
+            size = 0 if values[0] is None else len(values[0])
+        else:
+            size = _values_size(values)
+        core = self._core
+        if size < _BIG and core.thread is not None:  # submit()'s common case, inlined
+            # Without the lock: close() marks the writer closed before it queues its stop
+            # marker, so a record that still finds it open is written before the stop.
+            core.q.append((_REC, rec, wall_start, values, 0))
+            if core.error is not None or core.closed:
+                core.check()
+            return
+        core.submit((_REC, rec, wall_start, values, size), size)
 
     def step(self, rec: StepRecord) -> None:
         """Log one step record on ``/retriever/steps`` (log time = its tag time)."""

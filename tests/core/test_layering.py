@@ -202,7 +202,7 @@ def test_the_engine_imports_no_backend() -> None:
 
 def test_no_backend_touches_the_engines_private_names() -> None:
     private = _private_names("_engine")
-    assert {"_skip", "_build", "_log_row"} <= private  # the scan sees them
+    assert {"_skip", "_build", "_log_bind"} <= private  # the scan sees them
     for mod in set().union(*BACKENDS.values()):
         tree = ast.parse((PKG / f"{mod}.py").read_text())
         for node in ast.walk(tree):

@@ -16,7 +16,6 @@ import pytest
 import retriever.log as rlog
 from retriever import Flow, Latest, Pipeline, Queue, Rate, Source, Trigger
 from retriever._codec import encode, hash_value
-from retriever._engine import _hash
 from retriever._program import load_program
 
 
@@ -137,25 +136,55 @@ def test_the_canonical_agent_with_action_chunks_reads_back_the_same(tmp_path):
     assert any(s.detail and "chunk_index" in s.detail for s in res.steps())
 
 
-@pytest.mark.parametrize(
-    "value",
-    [
-        0,
-        -7,
-        2**63 - 1,
-        1.5,
-        "é",
-        b"\x00",
-        None,
-        True,
-        [1, (2, 3)],
-        {"b": 1, "a": [None]},
-        np.arange(6, dtype=np.int16).reshape(2, 3),
-        np.arange(6.0)[::2],
-        np.float32(2.5),
-        np.bool_(True),
-    ],
-)
-def test_hashing_from_the_encoding_is_hash_value(value):
-    assert _hash(value, encode(value)) == hash_value(value)
-    assert _hash(value, None) == hash_value(value)
+VALUES = [
+    0,
+    -7,
+    2**63 - 1,
+    2**64 - 1,
+    -(2**63),
+    1.5,
+    float("nan"),
+    "é",
+    b"\x00",
+    None,
+    True,
+    [1, (2, 3)],
+    {"b": 1, "a": [None]},
+    np.arange(6, dtype=np.int16).reshape(2, 3),
+    np.arange(6.0)[::2],
+    np.float32(2.5),
+    np.bool_(True),
+    "x" * 5000,
+]
+
+
+class Values(Source):
+    def step(self, inp: Any) -> Any:
+        return VALUES[self.tick % len(VALUES)]
+
+
+class Echo(Flow):
+    def step(self, inp: Any) -> Any:
+        return inp.values
+
+
+@pytest.mark.parametrize("ids", [False, True], ids=["full", "ids-only"])
+def test_every_kind_of_output_value_logs_its_hash_and_value(tmp_path, ids):
+    """Version-2 rows leave a value's hash to the value when the log holds its codec
+    bytes (scalars go as themselves into a batch's values array); the reader's hashes
+    must be ``hash_value``'s, and ID-only streams carry theirs."""
+    values = Values() @ Rate(hz=100)
+    echo = Echo(log="ids" if ids else "full") @ Rate(hz=100)
+    with Pipeline("Values") as pipe:
+        values.then(echo, sync=Latest())
+    path = tmp_path / "values.mcap"
+    res = pipe.run(until=len(VALUES) * 2 / 100, log=str(path))
+    r = same_as_logged(res, path)
+    want = {m.id: m.value for m in res.messages()}
+    for m in r.messages():
+        if m.stream == "echo.out" and ids:
+            assert not m.logged
+            continue
+        assert encode(m.value) == encode(want[m.id])
+    for s in r.steps():
+        assert s.output_hashes == [hash_value(want[i]) for i in s.outputs]

@@ -47,9 +47,9 @@ def test_info_reports_header_facts_counts_and_rates(cli, log):
     code, text = cli("log", "info", str(log))
     assert code == 0
     lines = text.splitlines()
-    assert lines[0].startswith(f"log         {log} (0.1")
+    assert lines[0].startswith(f"log         {log} (0.0")
     assert lines[1:4] == [
-        "format      version 1, complete",
+        "format      version 2, complete",
         "program     'Test': 4 flows, 3 edges",
         "run         backend sim, seed 3, semantics snapshot",
     ]
@@ -85,7 +85,7 @@ def test_info_counts_late_steps_and_flags_a_log_cut_short(cli, late_log, tmp_pat
     cut.write_bytes(data[: len(data) - 100])  # the summary section and footer are gone
     code, text = cli("log", "info", str(cut))
     assert code == 0
-    assert "format      version 1, truncated (cut short; read up to its last complete chunk)" in (
+    assert "format      version 2, truncated (cut short; read up to its last complete chunk)" in (
         text
     )
 

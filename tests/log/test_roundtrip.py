@@ -35,7 +35,7 @@ def test_round_trip_every_record_kind(options, corpus, same_value):
     data = corpus.log_bytes(**options)
     r = rlog.open(io.BytesIO(data))
     assert not r.truncated
-    assert r.version == rlog.FORMAT_VERSION == "1"
+    assert r.version == rlog.FORMAT_VERSION == "2"
     assert r.ir_json == '{"name": "Agent", "flows": [{"name": "cam"}], "edges": []}'
 
     steps = list(r.steps())
@@ -159,7 +159,7 @@ def test_header_metadata(corpus):
     r = rlog.open(io.BytesIO(corpus.log_bytes(metadata={"seed": "7", "semantics": "tag"})))
     md = r.metadata
     assert md["seed"] == "7" and md["semantics"] == "tag"
-    assert md["format_version"] == "1"
+    assert md["format_version"] == "2"
     assert md["python_version"] == ".".join(map(str, sys.version_info[:3]))
     for sdk in ("python-can", "dynamixel-sdk", "ur-rtde", "mujoco"):
         assert md[f"sdk:{sdk}"]  # a version or "absent"
@@ -230,7 +230,7 @@ def test_file_is_standard_mcap(corpus):
         "retriever.Stats",
     }
     (meta,) = [m for m in reader.iter_metadata() if m.name == "retriever"]
-    assert meta.metadata["format_version"] == "1" and meta.metadata["seed"] == "0"
+    assert meta.metadata["format_version"] == "2" and meta.metadata["seed"] == "0"
 
     cam = []
     for _schema, channel, message in reader.iter_messages(topics=["cam.out"]):
