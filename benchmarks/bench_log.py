@@ -124,6 +124,15 @@ def program() -> Pipeline:
     return pipe
 
 
+def _rss() -> int:
+    """Resident set size of this process (bytes, Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):
+        return 0
+
+
 def _cpu() -> tuple[float, float, float]:
     return time.perf_counter(), time.process_time(), time.thread_time()
 
@@ -135,8 +144,10 @@ def bench_program(seconds: float, tmp: str, compression: str) -> str:
     res0 = pipe.run(until=seconds)
     w1, p1, t1 = _cpu()
     path = os.path.join(tmp, "program.mcap")
+    rss0 = _rss()
     res = pipe.run(until=seconds, log=path, log_options={"compression": compression})
     w2, p2, t2 = _cpu()
+    held = _rss() - rss0  # what the logged run's result keeps in memory
     wall_nolog, main_nolog = w1 - w0, t1 - t0
     wall, main_cpu, proc_cpu = w2 - w1, t2 - t1, p2 - p1
     writer_cpu = proc_cpu - main_cpu  # every thread but the sim's: the log writer
@@ -161,6 +172,9 @@ def bench_program(seconds: float, tmp: str, compression: str) -> str:
         f"  writer thread CPU {writer_cpu:.3f} s = {writer_cpu / seconds:.1%} of a core at "
         f"real time; sim thread +{main_cpu - main_nolog:.3f} s for logging "
         f"({(main_cpu - main_nolog) / seconds:.1%})",
+        f"  per hour of run: log {size / 1e9 / seconds * 3600:.1f} GB on disk, "
+        f"memory +{held / 1e6 / seconds * 3600:.0f} MB held by the run "
+        f"(RSS growth over the logged run, scaled)",
     ]
     t_open = time.perf_counter()
     reader = rlog.open(path)

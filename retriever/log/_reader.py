@@ -1201,48 +1201,70 @@ def _v2_rows(d: dict[str, Any], hash_of: Callable[[str], str]) -> list[list[Any]
     """A version-2 step batch as exact version-1 rows (``StepRow`` order, IDs as
     strings, hashes as hex; ``hash_of(id)`` gives an output's hash the row leaves to
     the logged value). Raises ValueError/TypeError/LookupError if malformed."""
-    flows, n, c = _v2_columns(d)
+    flows, _, c = _v2_columns(d)
     prefixes = [f"{name}#" for name in d["layout"]["streams"]]
+    # Per flow: name, ports with the ID prefix of the stream each reads, out prefix.
+    plan = [
+        (
+            name,
+            list(zip(ports, [prefixes[i] for i in ins], strict=True)),
+            None if o is None else prefixes[o],
+        )
+        for name, ports, ins, o in flows
+    ]
+    for name in ("skipped", "detail", "late", "events"):  # checked once per column
+        kind = str if name == "skipped" else dict if name == "detail" else list
+        if not all(x is None or type(x) is kind for x in c[name]):
+            raise ValueError(f"step rows column {name!r} holds a value of the wrong type")
+    for name in ("tick", "wall_start", "wall_end"):
+        if not all(map(_is_int, c[name])):
+            raise ValueError(f"step rows column {name!r} holds a non-integer")
     out: list[list[Any]] = []
-    for j in range(n):
-        name, ports, ins, o = flows[c["flow"][j]]
-        sels, outs, hashes = c["sels"][j], c["outs"][j], c["hashes"][j]
+    append = out.append
+    for fi, tick, key, skipped, sels, outs, events, detail, we, late, ws, hashes in zip(
+        c["flow"],
+        c["tick"],
+        c["key"],
+        c["skipped"],
+        c["sels"],
+        c["outs"],
+        c["events"],
+        c["detail"],
+        c["wall_end"],
+        c["late"],
+        c["wall_start"],
+        c["hashes"],
+        strict=True,
+    ):
+        name, ports, out_prefix = plan[fi]
         if type(sels) is not list or len(sels) != len(ports):
             raise ValueError(f"step of {name!r}: {len(ports)} ports but selections {sels!r}")
         consumed = {
-            p: _v2_ids(prefixes[si], sel) for p, si, sel in zip(ports, ins, sels, strict=True)
+            p: [f"{pre}{sel}"] if type(sel) is int else _v2_ids(pre, sel)
+            for (p, pre), sel in zip(ports, sels, strict=True)
         }
         if outs is None:
             ids: list[str] = []
-        elif _is_int(outs):
-            if o is None:
+        elif type(outs) is int:
+            if out_prefix is None:
                 raise ValueError(f"step of {name!r}: an output index but no out stream")
-            ids = [f"{prefixes[o]}{outs}"]
+            ids = [f"{out_prefix}{outs}"]
         else:
             ids = [f"{prefixes[si]}{i}" for si, i in outs]
         if hashes is None:
-            hashes = [None] * len(ids)
-        elif type(hashes) is not list or len(hashes) != len(ids):
+            hexes = [hash_of(mid) for mid in ids]
+        elif type(hashes) is list and len(hashes) == len(ids):
+            hexes = []
+            for h, mid in zip(hashes, ids, strict=True):
+                if h is None:
+                    hexes.append(hash_of(mid))
+                elif type(h) is bytes and len(h) == 8:
+                    hexes.append(h.hex())
+                else:
+                    raise ValueError(f"step of {name!r}: bad output hash {h!r}")
+        else:
             raise ValueError(f"step of {name!r}: {len(ids)} outputs but hashes {hashes!r}")
-        hexes: list[str] = []
-        for h, mid in zip(hashes, ids, strict=True):
-            if h is None:
-                hexes.append(hash_of(mid))
-            elif type(h) is bytes and len(h) == 8:
-                hexes.append(h.hex())
-            else:
-                raise ValueError(f"step of {name!r}: bad output hash {h!r}")
-        tick, key, skipped, detail = c["tick"][j], c["key"][j], c["skipped"][j], c["detail"][j]
-        ws, we = c["wall_start"][j], c["wall_end"][j]
-        if not (
-            _is_int(tick)
-            and _is_int(ws)
-            and _is_int(we)
-            and (skipped is None or type(skipped) is str)
-            and (detail is None or type(detail) is dict)
-        ):
-            raise ValueError(f"step of {name!r}: bad field types")
-        out.append(
+        append(
             [
                 name,
                 tick,
@@ -1251,10 +1273,10 @@ def _v2_rows(d: dict[str, Any], hash_of: Callable[[str], str]) -> list[list[Any]
                 ids,
                 hexes,
                 skipped,
-                _str_list(c["late"][j], "late ports"),
+                [] if late is None else _str_list(late, "late ports"),
                 ws,
                 we,
-                _str_list(c["events"][j], "events"),
+                [] if events is None else _str_list(events, "events"),
                 detail,
             ]
         )
