@@ -25,7 +25,7 @@ import numpy as np
 from ._clocks import Rate, Trigger
 from ._codec import decode, encode, hash_value
 from ._edges import Port, Selection, Stream, make_port, port_meta
-from ._errors import ConfigError, FlowError, OutputTypeError
+from ._errors import ConfigError, FlowError, LogError, OutputTypeError
 from ._flow import Flow
 from ._ir import GraphIR
 from ._osclock import wall_ns as time_ns
@@ -842,14 +842,31 @@ class Engine:
             ws = raw[-2][8] if len(raw) > 1 else self.start_wall
         else:
             ws = self._measured_wall_start(rec)
-        w.record(rec, ws, values)
+        try:
+            w.record(rec, ws, values)
+        except LogError as e:
+            self._log_failed(w, rec, e)
 
     def write_step(self, rec: Raw) -> None:
         """Log the record just appended, not its messages (the caller logged them)."""
         w = self.writer
         if self._log_bound is not w:
             self._log_bind(w)
-        w.record(rec, self._wall_start(), None)
+        try:
+            w.record(rec, self._wall_start(), None)
+        except LogError as e:
+            self._log_failed(w, rec, e)
+
+    def _log_failed(self, w: Any, rec: Raw, e: LogError) -> None:
+        """The log cannot be written (a full disk, an I/O error): a ``log`` safety fault
+        at this record's tag (the actuators' safe action runs), and the run goes on
+        without a log. The file holds everything up to the last complete chunk."""
+        cause = w.take_error() or e
+        self.writer = None
+        self.supervisor.report(
+            Fault("log", "log", key_tag(rec[2]), f"writing the log failed: {cause}", time_ns()),
+            from_step=False,
+        )
 
     def _log_bind(self, writer: Any) -> None:
         """Give the log writer this run's layout (streams and flows by index)."""
@@ -867,6 +884,12 @@ class Engine:
         return Trace(self.rt_list, self.raw, self.streams, self.start_wall)
 
     def result(self, backend: str = "sim") -> RunResult:
+        w = self.writer
+        if w is not None and self.raw:  # a write error now is a fault of this run too
+            try:
+                w.flush()
+            except LogError as e:
+                self._log_failed(w, self.raw[-1], e)
         trace = self.trace()
         return RunResult(
             ir=self.ir,

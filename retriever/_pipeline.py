@@ -186,6 +186,7 @@ class Pipeline:
         log_options: dict[str, Any] | None = None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        log_split: str | None = None,
     ) -> RunResult:
         """Run the program until logical time ``until`` (s, half-open: every tick with
         time < until runs). See docs/design.md §5 for the backends.
@@ -196,8 +197,13 @@ class Pipeline:
         with them marked late (default: half the consumer's period, at most 50 ms);
         ``clock`` (live only): the time source, :data:`~retriever.OS_CLOCK` by default — a
         :class:`~retriever.VirtualClock` runs a live backend in virtual time (tests).
-        The sim backend is virtual time by construction and takes no clock."""
+        The sim backend is virtual time by construction and takes no clock.
+        ``log_split``: ``"1GB"`` or ``"1h"`` splits the log into parts of that size or
+        log time (docs/log-format.md, "Split logs")."""
         from ._backends import get_backend
+
+        if log_split is not None:
+            log_options = {**(log_options or {}), "split": log_split}
 
         runner = get_backend(backend)
         ir = self.compile()

@@ -56,13 +56,12 @@ EXIT_INTERRUPTED = 130
 
 
 def open_log(path: str) -> LogReader:
-    """Open a log, turning OS errors into a one-line :class:`LogError`."""
+    """Open a log (a file, or a split log's first part or directory), turning OS
+    errors into a one-line :class:`LogError`."""
     from .. import log as rlog
 
     if not os.path.exists(path):
         raise LogError(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise LogError(f"{path}: is a directory, not a log file")
     try:
         return rlog.open(path)
     except OSError as e:

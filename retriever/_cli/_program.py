@@ -65,7 +65,13 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
     args.doing = f"while loading the program {args.program}"
     pipe = load_program(args.program)
     args.doing = f"while running {args.program}"
-    res = pipe.run(backend=args.backend, until=args.until, log=args.log, seed=args.seed)
+    res = pipe.run(
+        backend=args.backend,
+        until=args.until,
+        log=args.log,
+        seed=args.seed,
+        log_split=args.log_split,
+    )
     text = res.summary()
     stopped = res.stats.get("stopped_by")
     if stopped:
@@ -157,5 +163,11 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--backend", default="sim", help="sim (default), trio, or an installed one")
     p.add_argument("--seed", type=int, default=0, help="seed of every flow's self.rng (default 0)")
     p.add_argument("--log", default=None, help="write an MCAP field log to this path")
+    p.add_argument(
+        "--log-split",
+        default=None,
+        metavar="SIZE_OR_TIME",
+        help="split the log into parts of this size or log time ('1GB', '1h')",
+    )
     p.set_defaults(fn=cmd_run, error_exit=EXIT_FAILED, code_exit=EXIT_FAILED)
     setattr(p, "error", _exit_1(p))  # noqa: B010 - argparse calls self.error

@@ -55,6 +55,10 @@ KEY_VERSION = "format_version"
 KEY_IR = "ir"
 KEY_HEADER_CRC = "header_crc32"
 KEY_METADATA_CRC = "metadata_crc32"
+# Split logs (LogWriter split=): each part's header says which part of which run it is.
+KEY_SPLIT = "split"
+KEY_PART = "part"
+KEY_RUN_ID = "run_id"
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = ""  # MCAP registry: self-describing encodings need no schema text

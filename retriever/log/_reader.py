@@ -29,6 +29,7 @@ from __future__ import annotations
 import bisect
 import builtins
 import difflib
+import glob
 import hashlib
 import importlib
 import io
@@ -57,6 +58,7 @@ from .._records import (
 )
 from . import _format as fmt
 from ._deps import LogUnavailableError, require_mcap
+from ._writer import part_path
 
 __all__ = ["LogReader", "LoggedMessage", "open"]
 
@@ -726,18 +728,146 @@ def open(file: str | os.PathLike[str] | IO[bytes]) -> LogReader:
     """Open a field log for reading; see :class:`LogReader`.
 
     ``file`` is a path or a binary file object (read from offset 0, and again later for
-    payloads: keep it open while using the reader). Raises :class:`~retriever.LogError`
-    for anything that is not a readable Retriever log.
+    payloads: keep it open while using the reader). A split log (``log_split=``) opens
+    as one from its first part or from the directory holding its parts. Raises
+    :class:`~retriever.LogError` for anything that is not a readable Retriever log.
     """
     mcap = require_mcap()
+    if isinstance(file, str | os.PathLike) and os.path.isdir(file):
+        return _open_dir(os.fspath(file), mcap)
     src = _Source(file)
-    if src.file is not None:
-        scan = _scan(src, src.file, mcap)
-    else:
-        assert src.path is not None
-        with builtins.open(src.path, "rb") as f:
-            scan = _scan(src, f, mcap)
+    scan = _scan_source(src, mcap)
+    if src.path is not None and scan.metadata.get(fmt.KEY_PART) == "0":
+        more = _later_parts(src.path)
+        if more:
+            return _open_parts(src.path, [(src, scan), *((_Source(p), None) for p in more)], mcap)
     return LogReader(src, scan)
+
+
+def _scan_source(src: _Source, mcap: Any) -> _Scan:
+    if src.file is not None:
+        return _scan(src, src.file, mcap)
+    assert src.path is not None
+    with builtins.open(src.path, "rb") as f:
+        return _scan(src, f, mcap)
+
+
+def _later_parts(first: str) -> list[str]:
+    """The files next to ``first`` named as its later parts, in order; LogError if one
+    is missing between them."""
+    root, ext = os.path.splitext(first)
+    found: dict[int, str] = {}
+    for p in glob.glob(f"{glob.escape(root)}.[0-9][0-9][0-9][0-9]{glob.escape(ext)}"):
+        found[int(p[len(root) + 1 : len(root) + 5])] = p
+    for k in range(1, len(found) + 1):
+        if k not in found:
+            raise LogError(
+                f"{first}: part {k} of this split log is missing "
+                f"({part_path(first, k)}); parts {sorted(found)} are there"
+            )
+    return [found[k] for k in sorted(found)]
+
+
+def _open_dir(path: str, mcap: Any) -> LogReader:
+    """A directory holding one split log's parts (or one log)."""
+    files = sorted(os.path.join(path, f) for f in os.listdir(path) if f.endswith(".mcap"))
+    scanned = [(s, _scan_source(s, mcap)) for s in map(_Source, files)]
+    runs = {
+        (scan.metadata.get(fmt.KEY_RUN_ID), scan.metadata.get(fmt.KEY_PART) is None)
+        for _, scan in scanned
+    }
+    if not scanned:
+        raise LogError(f"{path}: a directory without a log (no .mcap files)")
+    if len(scanned) == 1 and scanned[0][1].metadata.get(fmt.KEY_PART) is None:
+        return LogReader(*scanned[0])
+    if len(runs) != 1 or next(iter(runs))[1]:
+        raise LogError(
+            f"{path}: holds {len(scanned)} logs that are not the parts of one split log; "
+            f"open one of them ({', '.join(os.path.basename(f) for f in files[:3])}"
+            f"{', ...' if len(files) > 3 else ''})"
+        )
+    by_part = sorted(scanned, key=lambda e: int(e[1].metadata[fmt.KEY_PART]))
+    first = by_part[0][0].path
+    assert first is not None
+    return _open_parts(first, list(by_part), mcap)
+
+
+def _open_parts(first: str, parts: list[tuple[_Source, _Scan | None]], mcap: Any) -> LogReader:
+    """The parts of a split log as one reader: each part checked as a log of its own,
+    all of one run, numbered 0, 1, ... with the same program."""
+    scans: list[_Scan] = []
+    sizes: list[int] = []
+    for k, (src, scan) in enumerate(parts):
+        if scan is None:
+            scan = _scan_source(src, mcap)
+        md, md0 = scan.metadata, (scans[0].metadata if scans else scan.metadata)
+        if md.get(fmt.KEY_PART) != str(k) or md.get(fmt.KEY_RUN_ID) != md0.get(fmt.KEY_RUN_ID):
+            raise LogError(
+                f"{src.name}: not part {k} of the split log {first} (its header says part "
+                f"{md.get(fmt.KEY_PART)!r} of run {md.get(fmt.KEY_RUN_ID)!r})"
+            )
+        if md.get(fmt.KEY_IR) != md0.get(fmt.KEY_IR):
+            raise LogError(f"{src.name}: its program differs from the first part's ({first})")
+        scans.append(scan)
+        sizes.append(scan.size)
+    merged = _merge(scans, sizes)
+    return LogReader(_Parts(first, [s for s, _ in parts], sizes), merged)
+
+
+class _Parts(_Source):
+    """The files of a split log read as one address space (part k at its offset)."""
+
+    def __init__(self, name: str, sources: list[_Source], sizes: list[int]) -> None:
+        self.path = None
+        self.file = None
+        self.name = name
+        self.sources = sources
+        self.bases = [sum(sizes[:k]) for k in range(len(sizes))]
+
+    def read_at(self, offset: int, length: int) -> bytes:
+        k = bisect.bisect_right(self.bases, offset) - 1
+        return self.sources[k].read_at(offset - self.bases[k], length)
+
+
+def _merge(scans: list[_Scan], sizes: list[int]) -> _Scan:
+    """One index over the parts' indexes (chunk numbers, inline slots and file offsets
+    shifted to the parts' place)."""
+    m = _Scan.__new__(_Scan)
+    first = scans[0]
+    m.metadata = dict(first.metadata)
+    m.library = first.library
+    m.truncated = any(s.truncated for s in scans)
+    m.chunks, m.inline, m.cache, m.cache_bytes = [], [], OrderedDict(), 0
+    m.exact_batches, m.messages, m.steps = set(), [], []
+    m.faults, m.drops, m.stats, m.kinds = [], [], [], {}
+    base = 0
+    for k, (s, size) in enumerate(zip(scans, sizes, strict=True)):
+        cb, ib = len(m.chunks), len(m.inline)
+
+        def at(
+            seg: int, a: int, b: int, cb: int = cb, ib: int = ib, base: int = base
+        ) -> tuple[int, int, int]:
+            if seg >= 0:
+                return seg + cb, a, b
+            if seg == -2:
+                return seg, a + ib, b
+            return seg, a + base, b + base
+
+        m.chunks += [
+            _Chunk(c.record_offset + base, c.offset + base, c.length, c.compression, c.size, c.crc)
+            for c in s.chunks
+        ]
+        m.inline += s.inline
+        m.exact_batches |= {at(seg, a, 0)[:2] for seg, a in s.exact_batches}
+        m.messages += [(*e[:6], *at(e[6], e[7], e[8]), e[9]) for e in s.messages]
+        m.steps += [(e[0], e[1], *at(e[2], e[3], e[4]), e[5]) for e in s.steps]
+        m.faults += [(key, len(m.faults) + i, f) for i, (key, _, f) in enumerate(s.faults)]
+        m.drops += [(key, len(m.drops) + i, d) for i, (key, _, d) in enumerate(s.drops)]
+        m.stats += [(t, len(m.stats) + i, p) for i, (t, _, p) in enumerate(s.stats)]
+        # channel ids are per part: number them apart (only the topics are used here)
+        m.kinds.update({(k << 16) | ch: v for ch, v in s.kinds.items()})
+        base += size
+    return m
 
 
 def _scan(src: _Source, f: IO[bytes], mcap: Any) -> _Scan:
@@ -1055,7 +1185,7 @@ def _pack_plain(value: Any) -> bytes:
     """The codec bytes of a scalar from a batch's values array (plain msgpack)."""
     if type(value) not in (int, float, str, bool, type(None)):
         raise ValueError(f"a message batch's values array holds {type(value).__name__}")
-    return msgpack.packb(value, use_bin_type=True)  # type: ignore[no-any-return]
+    return bytes(msgpack.packb(value, use_bin_type=True))
 
 
 def _columns(payload: Buffer) -> tuple[dict[str, Any], int, int]:
@@ -1133,7 +1263,7 @@ def _v2_columns(d: Any) -> tuple[list[Any], int, dict[str, list[Any]]]:
     if not isinstance(d, dict) or list(d.get("fields") or ()) != list(fmt.RECORD_FIELDS):
         raise ValueError("step rows without the version-2 record fields")
     layout, n = d.get("layout"), d.get("n")
-    if not isinstance(layout, dict) or not _is_int(n) or n < 0:
+    if not isinstance(layout, dict) or type(n) is not int or n < 0:
         raise ValueError("step rows without a layout or a row count")
     if sorted(d) != sorted(("layout", "fields", "n", *_V2_COLUMNS)):
         raise ValueError(f"step rows with columns {sorted(d)}")

@@ -33,6 +33,7 @@ import json
 import math
 import os
 import platform
+import re
 import stat
 import struct
 import sys
@@ -69,8 +70,8 @@ _IN_VALUES = -2  # a message batch's size for a value in its values array
 #: ``LogWriter.record``'s ``values`` for a step whose one output is a scalar (int, float,
 #: str, bool, None): the writer takes it from the stream as it is.
 SCALAR: Any = object()
+_NEVER = 1 << 256  # a tag key beyond any
 _MSG_BATCH_BYTES = 64 << 10  # a stream's message batch is written once its values reach this
-_RECORD_BATCH = 256  # rows per version-2 step batch (LogWriter.record)
 
 # Queue item kinds (first tuple element).
 _MSG, _STEP, _REC, _FAULT, _DROP, _STATS = range(6)
@@ -123,6 +124,41 @@ class _FlushRequest:
         self.done = threading.Event()
 
 
+_SIZES = {"b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12}
+_SIZES.update({"kib": 1 << 10, "mib": 1 << 20, "gib": 1 << 30, "tib": 1 << 40})
+_TIMES = {"s": 10**9, "min": 60 * 10**9, "h": 3600 * 10**9, "d": 86400 * 10**9}
+
+
+def parse_split(text: Any) -> tuple[str, int]:
+    """``"1GB"`` -> ``("bytes", 10**9)``, ``"1h"`` -> ``("time", 3600 * 10**9)`` (ns of
+    log time); units B, KB, MB, GB, TB, KiB .. TiB, s, min, h, d."""
+    m = (
+        re.fullmatch(r"\s*([0-9]+(?:\.[0-9]*)?)\s*([A-Za-z]+)\s*", text)
+        if isinstance(text, str)
+        else None
+    )
+    unit = m.group(2).lower() if m else ""
+    if m is None or (unit not in _SIZES and unit not in _TIMES):
+        raise ConfigError(
+            f"log_split: expected a size like '1GB' or '500MiB' or a log time like '1h' or "
+            f"'30min', got {text!r}"
+        )
+    kind = "bytes" if unit in _SIZES else "time"
+    limit = round(float(m.group(1)) * (_SIZES.get(unit) or _TIMES[unit]))
+    if limit <= 0:
+        raise ConfigError(f"log_split: must be more than zero, got {text!r}")
+    return kind, limit
+
+
+def part_path(path: str, k: int) -> str:
+    """Where part ``k`` of a split log whose first part is ``path`` goes
+    (``run.mcap``, ``run.0001.mcap``, ``run.0002.mcap``, ...)."""
+    if k == 0:
+        return path
+    root, ext = os.path.splitext(path)
+    return f"{root}.{k:04d}{ext or '.mcap'}"
+
+
 def _resolve_compression(name: str) -> str:
     if name != "auto":
         return name
@@ -147,30 +183,28 @@ class _Sink:
         compression: str,
         fsync: bool,
         step_batch: int,
+        split: tuple[str, int] | None = None,
+        path: str | None = None,
     ) -> None:
         w = mcap.writer
-        ctype = {
+        self._ctype = {
             "none": w.CompressionType.NONE,
             "lz4": w.CompressionType.LZ4,
             "zstd": w.CompressionType.ZSTD,
         }[compression]
         self._mcap = mcap
-        self._stream = stream
-        self._w = w.Writer(
-            stream,
-            chunk_size=chunk_size,
-            compression=ctype,
-            enable_crcs=True,
-            enable_data_crcs=True,
-        )
-        self._fd: int | None = None
-        if fsync:
-            try:
-                fd = stream.fileno()
-                if stat.S_ISREG(os.fstat(fd).st_mode):
-                    self._fd = fd
-            except (AttributeError, OSError, ValueError):
-                self._fd = None  # memory buffers and pipes have nothing to fsync
+        self._chunk_size = chunk_size
+        self._fsync = fsync
+        self._open(stream)
+        # Splitting into parts (LogWriter split=): by file bytes or by log time (ns).
+        self._split = split
+        self._path = path
+        self._split_due = False
+        self._part_t0: int | None = None
+        # Record path: the tag key from which a record starts the next part (time split).
+        self._split_key = 0 if split is not None and split[0] == "time" else _NEVER
+        self._metadata: dict[str, str] = {}
+        self.parts: list[str] = [] if path is None else [path]
         self._step_batch = step_batch
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -188,7 +222,7 @@ class _Sink:
         self._wss: list[int] = []
         self._hashes: list[Any] = []
         self._any_hash = False  # some pending row stores an output hash
-        self._rec_batch = max(step_batch, _RECORD_BATCH) if step_batch > 1 else 1
+        self._rec_batch = 1 if step_batch == 1 else 4 * step_batch
         self._row_packer = msgpack.Packer(use_bin_type=True, default=self._row_default)
         self._dirty = False
         self.records = 0
@@ -198,7 +232,62 @@ class _Sink:
         self.flushes = 0
         self.counts = {"messages": 0, "steps": 0, "faults": 0, "drops": 0, "stats": 0}
 
+    def _open(self, stream: IO[bytes]) -> None:
+        """Start an MCAP writer on ``stream`` (the file, or the next part)."""
+        self._stream = stream
+        self._w = self._mcap.writer.Writer(
+            stream,
+            chunk_size=self._chunk_size,
+            compression=self._ctype,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._fd: int | None = None
+        if self._fsync:
+            try:
+                fd = stream.fileno()
+                if stat.S_ISREG(os.fstat(fd).st_mode):
+                    self._fd = fd
+            except (AttributeError, OSError, ValueError):
+                self._fd = None  # memory buffers and pipes have nothing to fsync
+
+    def _check_split(self, log_time: int) -> None:
+        """After a write: is the part full (bytes) or long enough (log time)?"""
+        kind, limit = self._split  # type: ignore[misc]
+        if kind == "bytes":
+            self._split_due = self._stream.tell() >= limit
+        elif self._part_t0 is None:
+            self._part_t0 = log_time
+        else:
+            self._split_due = log_time - self._part_t0 >= limit
+
+    def rotate(self) -> None:
+        """Close this part (a complete MCAP file) and continue in the next one, which
+        starts with the same header (``part`` = its number)."""
+        self._split_due = False
+        self._emit_records()
+        self._emit_steps()
+        self._w.finish()
+        self._stream.flush()
+        if self._fd is not None:
+            os.fsync(self._fd)
+        assert self._path is not None
+        path = part_path(self._path, len(self.parts))
+        stream = open(path, "wb")  # noqa: SIM115 - closed at the next part or by close()
+        self._stream.close()
+        self.parts.append(path)
+        self._open(stream)
+        self._schemas = {}
+        self._channels = {}
+        self._part_t0 = None
+        if self._split_key != _NEVER:
+            self._split_key = 0
+        md = dict(self._metadata)
+        md[fmt.KEY_PART] = str(len(self.parts) - 1)
+        self.start(md)
+
     def start(self, metadata: dict[str, str]) -> None:
+        self._metadata = metadata
         mcap = self._mcap
         library = f"retriever/{metadata['retriever_version']} {mcap.writer.LIBRARY_IDENTIFIER}"
         rb = mcap.data_stream.RecordBuilder()
@@ -234,6 +323,8 @@ class _Sink:
         """Write one MCAP message holding ``n`` records of ``kind``."""
         ch = self._channel(topic, schema)
         self._w.add_message(ch, log_time=log_time, data=data, publish_time=wall, sequence=seq)
+        if self._split is not None:
+            self._check_split(log_time)
         self.payload_bytes += len(data)
         self.records += n
         self.counts[kind] += n
@@ -295,6 +386,10 @@ class _Sink:
         if ch is None:
             ch = self._channel(stream, fmt.SCHEMA_MESSAGE)
         self._w.add_message(ch, log_time=t, data=data, publish_time=wall, sequence=seq & 0xFFFFFFFF)
+        if self._split is not None:
+            self._check_split(t)
+            if self._split_due:
+                self.rotate()
         self.payload_bytes += len(data)
         self.records += 1
         self.counts["messages"] += 1
@@ -314,6 +409,8 @@ class _Sink:
         self._rows.append(row)
         if len(self._rows) >= self._step_batch:
             self._emit_steps()
+            if self._split_due:
+                self.rotate()
 
     # -- version-2 record path ------------------------------------------------------
 
@@ -360,7 +457,17 @@ class _Sink:
             return list(obj)
         raise TypeError(f"cannot serialize {type(obj).__qualname__} in a step record")
 
+    def _split_at(self, key: int) -> None:
+        """A record at tag key ``key`` reached the time split: start the part there."""
+        if self._part_t0 is not None:
+            self.rotate()
+        self._part_t0 = t0 = key >> MICRO_BITS
+        assert self._split is not None
+        self._split_key = (t0 + self._split[1]) << MICRO_BITS
+
     def _record(self, rec: tuple[Any, ...], wall_start: int, values: Any) -> None:
+        if rec[2] >= self._split_key:
+            self._split_at(rec[2])
         self._recs.append(rec)
         self._wss.append(wall_start)
         outs = rec[5]
@@ -384,6 +491,8 @@ class _Sink:
                     self._hashes.append(None)
                     if len(self._recs) >= self._rec_batch:
                         self._emit_records()
+                        if self._split_due:
+                            self.rotate()
                     return
                 try:
                     values = (_codec.encode(v),)
@@ -408,6 +517,8 @@ class _Sink:
             self._any_hash = self._any_hash or any(h is not None for h in hashes)
         if len(self._recs) >= self._rec_batch:
             self._emit_records()
+            if self._split_due:
+                self.rotate()
 
     def _out(self, sidx: int, i: int, wall: int, values: Any, k: int, full: bool) -> bytes | None:
         """Output ``k`` of a step (message ``i`` of stream ``sidx``): its message queued
@@ -476,6 +587,8 @@ class _Sink:
             publish_time=wall[0],
             sequence=seq[0] & 0xFFFFFFFF,
         )
+        if self._split is not None:
+            self._check_split(key[0] >> MICRO_BITS)
         self.payload_bytes += len(data)
         self.records += n
         self.counts["messages"] += n
@@ -575,6 +688,8 @@ class _Sink:
     def flush(self) -> None:
         self._emit_records()
         self._emit_steps()
+        if self._split_due:
+            self.rotate()
         if not self._dirty:
             return
         self._w.flush()
@@ -584,6 +699,9 @@ class _Sink:
         self.flushes += 1
         self.records_flushed = self.records
         self.file_bytes = self._stream.tell()
+        split = self._split
+        if split is not None and split[0] == "bytes" and self.file_bytes >= split[1]:
+            self.rotate()  # chunks reach the file at flushes
 
     def finish(self) -> None:
         self._emit_records()
@@ -683,6 +801,7 @@ class _Core:
         self.q: collections.deque[Any] = collections.deque()
         self.wake = threading.Event()
         self.error: BaseException | None = None
+        self.error_taken = False  # take_error(): the owner handles it (no LogError again)
         self.io_broken = False
         self.closed = False
         self.dropped = 0
@@ -701,7 +820,7 @@ class _Core:
     # -- caller side ---------------------------------------------------------------
 
     def check(self) -> None:
-        if self.error is not None:
+        if self.error is not None and not self.error_taken:
             raise LogError(f"writing the log failed: {self.error}") from self.error
         if self.closed:
             raise ValueError("the LogWriter is closed")
@@ -902,10 +1021,10 @@ class _Core:
         finally:
             if self.owned_file is not None:
                 try:
-                    self.owned_file.close()
+                    self.sink._stream.close()  # the last part's file (the first unless split)
                 except OSError as e:
                     self.fail(e, io=True)
-        if self.error is not None:
+        if self.error is not None and not self.error_taken:
             raise LogError(f"writing the log failed: {self.error}") from self.error
 
 
@@ -925,10 +1044,15 @@ class LogWriter:
     - ``chunk_size``: bytes per MCAP chunk before it is closed early (default 1 MiB).
     - ``step_batch``: step records per MCAP message on ``/retriever/steps`` (default 64:
       mcap-python costs ~5 µs per message, which a 1 kHz controller would feel; ``1``
-      writes one ``StepRecord.to_dict()`` per message).
+      writes one ``StepRecord.to_dict()`` per message). :meth:`record` batches four
+      times as many rows (256 by default; 1 with ``step_batch=1``).
     - ``max_pending_bytes``: backpressure bound for bulk message values waiting for the
       writer thread (default 256 MiB; ``None``: unbounded).
     - ``fsync``: also ``os.fsync`` a regular file at each flush (power-loss safety).
+    - ``split``: ``"1GB"`` (file size) or ``"1h"`` (log time) per part: the log goes
+      into parts ``run.mcap``, ``run.0001.mcap``, ... each a complete MCAP file with the
+      header (``part``, ``split``, ``run_id`` entries); ``retriever.log.open`` of the
+      first part or of their directory reads them as one. Needs a path.
 
     See the module docstring for guarantees and ownership of logged objects.
     """
@@ -948,6 +1072,7 @@ class LogWriter:
         step_batch: int = 64,
         max_pending_bytes: int | None = 256 << 20,
         fsync: bool = True,
+        split: str | None = None,
     ) -> None:
         if not (
             isinstance(flush_interval, int | float)
@@ -972,7 +1097,14 @@ class LogWriter:
                 f"LogWriter: max_pending_bytes must be an int >= 1 or None, "
                 f"got {max_pending_bytes!r}"
             )
+        split_at = None if split is None else parse_split(split)
+        if split_at is not None and not isinstance(file, str | os.PathLike):
+            raise ConfigError("LogWriter: split= needs a path (parts are files next to it)")
         header = _header_metadata(ir_json, metadata)
+        if split is not None:
+            header[fmt.KEY_SPLIT] = split
+            header[fmt.KEY_PART] = "0"
+            header[fmt.KEY_RUN_ID] = f"{os.getpid():x}-{monotonic_ns():x}-{id(self):x}"
         mcap = require_mcap()
         compression = _resolve_compression(compression)
 
@@ -992,6 +1124,8 @@ class LogWriter:
                 compression=compression,
                 fsync=fsync,
                 step_batch=step_batch,
+                split=split_at,
+                path=self.path,
             )
             sink.start(header)
         except BaseException:
@@ -1134,6 +1268,23 @@ class LogWriter:
         """Write everything logged so far and flush it to the OS; returns when done."""
         self._core.flush()
 
+    @property
+    def parts(self) -> list[str]:
+        """The files written so far: the path, then (``split=``) the further parts."""
+        return list(self._core.sink.parts)
+
+    def take_error(self) -> BaseException | None:
+        """The write error that stopped this writer (None if none), handed to the caller
+        to handle: from here on, calls and :meth:`close` no longer raise it, and what is
+        logged after it is counted as ``dropped`` (the runtime turns it into a ``log``
+        safety fault)."""
+        core = self._core
+        with core.cond:
+            if core.error is None:
+                return None
+            core.error_taken = True
+            return core.error
+
     def statistics(self) -> dict[str, Any]:
         """Counters: ``records`` (written to the file buffer), ``records_flushed`` (on
         the OS side of the last flush), per-kind counts, ``payload_bytes``,
@@ -1189,7 +1340,14 @@ def _header_metadata(ir_json: str, metadata: dict[str, str] | None) -> dict[str,
         md[f"{lib}_version"] = _dist_version(lib)
     for sdk in _SDKS:
         md[f"sdk:{sdk}"] = _dist_version(sdk)
-    reserved = {*md, fmt.KEY_HEADER_CRC, fmt.KEY_METADATA_CRC}
+    reserved = {
+        *md,
+        fmt.KEY_HEADER_CRC,
+        fmt.KEY_METADATA_CRC,
+        fmt.KEY_SPLIT,
+        fmt.KEY_PART,
+        fmt.KEY_RUN_ID,
+    }
     for key, value in (metadata or {}).items():
         if not isinstance(key, str) or not isinstance(value, str):
             raise TypeError(
