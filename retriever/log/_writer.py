@@ -964,20 +964,17 @@ class _Core:
         if depth > self.max_depth:
             self.max_depth = depth
         n = 0
+        popleft = q.popleft
+        record = self.sink._record
         while True:
             try:
-                item = q.popleft()
+                item = popleft()
             except IndexError:
                 return False
-            if item is _STOP:
-                return True
-            if type(item) is _FlushRequest:
-                self.do_flush()
-                item.done.set()
-                continue
-            if item[0] == _REC and self.error is None:
+            n += 1
+            if type(item) is tuple and item[0] == _REC and self.error is None:
                 try:  # the common case, without process()'s indirection
-                    self.sink._record(item[1], item[2], item[3])
+                    record(item[1], item[2], item[3])
                 except _RecordError as e:
                     self.dropped += e.dropped
                     self.fail(e, io=False)
@@ -986,11 +983,16 @@ class _Core:
                     self.fail(e, io=True)
                 if item[4] >= _BIG:
                     self._release(item)
+            elif item is _STOP:
+                return True
+            elif type(item) is _FlushRequest:
+                self.do_flush()
+                item.done.set()
+                continue
             else:
                 self.process(item)
                 self._release(item)
-            n += 1
-            if n % 512 == 0 and _io_now() >= self.deadline:
+            if not n & 511 and _io_now() >= self.deadline:
                 self.do_flush()  # a long backlog still gets flushed on time
 
     def close(self) -> None:

@@ -194,15 +194,23 @@ def small_disk(tmp_path: Path) -> Any:
         subprocess.run(["umount", str(mnt)], check=True)
 
 
-def test_a_full_disk_is_a_safety_fault_and_the_log_reads_up_to_it(small_disk):
-    dev = InMemoryActuator(dof=2)
+def _full_disk_program(dev: InMemoryActuator) -> Pipeline:
     with Pipeline("Full") as pipe:
         (Noise() @ Rate(hz=200)).then(Echo() @ Rate(hz=10), sync=Latest())
         (Commander() @ Rate(hz=50)).then(
             ActuatorFlow(dev, LIM, name="arm") @ Rate(hz=50), sync=Latest()
         )
+    return pipe
+
+
+def test_a_full_disk_is_a_safety_fault_and_the_log_reads_up_to_it(small_disk):
+    """Writing in the run's thread (``background=False``), the failure surfaces at the
+    step whose record did not fit: the fault's tag is where the log ends."""
+    dev = InMemoryActuator(dof=2)
+    pipe = _full_disk_program(dev)
     path = small_disk / "run.mcap"
-    res = pipe.run(until=10.0, log=str(path), log_options={"chunk_size": 8192})
+    options = {"chunk_size": 8192, "background": False}
+    res = pipe.run(until=10.0, log=str(path), log_options=options)
     assert [f.kind for f in res.faults] == ["log"], res.faults
     fault = res.faults[0]
     assert "No space left on device" in fault.cause and fault.source == "log"
@@ -225,3 +233,19 @@ class Echo(Flow):
     def step(self, inp: Any) -> int:
         (x,) = inp
         return 0 if x is None else int(x[0])
+
+
+def test_a_full_disk_with_the_writer_thread_is_a_fault_too(small_disk):
+    """With the writer thread (the default) the run may finish before the writer hits
+    the full disk: the failure is then found when the run ends, still as a fault with
+    the safe action, and the log still reads up to it."""
+    dev = InMemoryActuator(dof=2)
+    path = small_disk / "run.mcap"
+    res = _full_disk_program(dev).run(until=10.0, log=str(path), log_options={"chunk_size": 8192})
+    assert [f.kind for f in res.faults] == ["log"], res.faults
+    assert "No space left on device" in res.faults[0].cause
+    assert len(dev.safe_stops) == 1
+    r = rlog.open(path)
+    assert r.truncated and 10 < r.step_count() < len(list(res.steps()))
+    want = {(s.flow, s.tick): s for s in res.steps()}
+    assert all(want[(s.flow, s.tick)] == s for s in r.steps())
