@@ -103,14 +103,19 @@ def _facts(
 ) -> list[tuple[str, str]]:
     """The header lines: file, format, program, run, writer, span, record counts."""
     md = reader.metadata
-    size = os.path.getsize(path)
+    files = reader.parts or [path]
+    size = sum(os.path.getsize(f) for f in files)
     state = (
         "truncated (cut short; read up to its last complete chunk)"
         if reader.truncated
         else ("complete")
     )
     facts = [
-        ("log", f"{path} ({size / 1e6:.3g} MB)"),
+        (
+            "log",
+            f"{path} ({size / 1e6:.3g} MB"
+            + (f" in {len(files)} parts)" if len(files) > 1 else ")"),
+        ),
         ("format", f"version {reader.version}, {state}"),
         ("program", f"{ir.name!r}: {len(ir.flows)} flows, {len(ir.edges)} edges"),
         (

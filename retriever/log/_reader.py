@@ -896,6 +896,12 @@ class LogReader:
         self._src = src
         self._name = src.name
         self.name: str = src.name  # the path opened, or the file object's ``name``
+        #: the files read: the path, or a split log's parts in order ([] for a file object)
+        self.parts: list[str] = (
+            [s.path for s in src.sources if s.path is not None]
+            if isinstance(src, _Parts)
+            else ([src.path] if src.path is not None else [])
+        )
         md = dict(scan.metadata)
         self.ir_json: str = md.pop(fmt.KEY_IR)
         for key in (fmt.KEY_HEADER_CRC, fmt.KEY_METADATA_CRC):

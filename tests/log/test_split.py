@@ -113,6 +113,7 @@ def test_a_split_log_replays_as_one_with_no_divergence(prog, split_run, cli):
         assert code == 0 and "0 divergences" in text, text
         code, text = cli("log", "info", str(target))
         assert code == 0 and "875 steps" in text, text
+        assert f"MB in {len(_parts(d))} parts)" in text.splitlines()[0]
 
 
 def test_split_by_size(tmp_path):
