@@ -9,7 +9,9 @@ Guarantees:
 - Nothing is dropped silently. Records queue without limit except bulk message values
   (>= 4 KiB), which stop the caller once ``max_pending_bytes`` are waiting
   (backpressure, counted in :meth:`LogWriter.statistics`). Records that could not be
-  written after a failure are counted as ``dropped``.
+  written after a failure are counted as ``dropped``; after an I/O failure that also
+  counts every record not yet flushed when it happened (the file holds what was
+  flushed, and perhaps some more), so ``dropped`` is then an upper bound.
 - An error on the writer thread (disk full, an unserializable step record) is raised as
   :class:`~retriever.LogError` from the original on the next call and by ``close()``;
   the writer stops writing at that point.
@@ -114,6 +116,16 @@ class _RecordError(Exception):
 
     def __init__(self, message: str, dropped: int = 1) -> None:
         super().__init__(message)
+        self.dropped = dropped
+
+
+class _BatchLost(Exception):
+    """Writing a batch failed (I/O); ``dropped`` records went with it (counted here, so
+    not again for the item that triggered it)."""
+
+    def __init__(self, error: BaseException, dropped: int) -> None:
+        super().__init__(str(error))
+        self.error = error
         self.dropped = dropped
 
 
@@ -580,13 +592,16 @@ class _Sink:
         )
         n = len(seq)
         ch = self._channel(self._streams[sidx].name, fmt.SCHEMA_MESSAGES)
-        self._w.add_message(
-            ch,
-            log_time=key[0] >> MICRO_BITS,
-            data=data,
-            publish_time=wall[0],
-            sequence=seq[0] & 0xFFFFFFFF,
-        )
+        try:
+            self._w.add_message(
+                ch,
+                log_time=key[0] >> MICRO_BITS,
+                data=data,
+                publish_time=wall[0],
+                sequence=seq[0] & 0xFFFFFFFF,
+            )
+        except Exception as e:
+            raise _BatchLost(e, n) from e
         if self._split is not None:
             self._check_split(key[0] >> MICRO_BITS)
         self.payload_bytes += len(data)
@@ -626,9 +641,12 @@ class _Sink:
         log_time = min(r[2] for r in recs) >> MICRO_BITS
         wall = min(wss)
         seq = self._batches
-        self._add(
-            "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEP_ROWS, log_time, wall, seq, data, len(recs)
-        )
+        try:
+            self._add(
+                "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEP_ROWS, log_time, wall, seq, data, len(recs)
+            )
+        except Exception as e:
+            raise _BatchLost(e, len(recs)) from e
         self._batches = (self._batches + 1) & 0xFFFFFFFF
 
     def _pack_rows(
@@ -653,6 +671,11 @@ class _Sink:
         parts += (p.pack("wall_start"), _ints(p, wss, "Q"))
         parts += (p.pack("hashes"), p.pack(hashes if any_hash else None))
         return b"".join(parts)
+
+    def pending(self) -> int:
+        """Records taken but not yet in a batch written to the file."""
+        msgs = sum(len(c.rows) for c in self._cols if c is not None)
+        return len(self._recs) + len(self._rows) + msgs
 
     def _row_packable(self, rec: tuple[Any, ...], hashes: Any) -> bool:
         try:
@@ -682,7 +705,12 @@ class _Sink:
         log_time = min(r[2][0] for r in rows)
         wall = min(r[8] for r in rows)
         seq = self._batches
-        self._add("steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEPS, log_time, wall, seq, data, len(rows))
+        try:
+            self._add(
+                "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEPS, log_time, wall, seq, data, len(rows)
+            )
+        except Exception as e:
+            raise _BatchLost(e, len(rows)) from e
         self._batches = (self._batches + 1) & 0xFFFFFFFF
 
     def flush(self) -> None:
@@ -766,6 +794,14 @@ def _size(item: Any) -> int:
     if kind == _REC:
         return item[4]
     return 0
+
+
+def _count(item: tuple[Any, ...]) -> int:
+    """Records in a queue item: a step record brings the messages it output."""
+    if item[0] != _REC:
+        return 1
+    values = item[3]
+    return 1 + (0 if not values else 1 if values is SCALAR else len(values))
 
 
 def _packable(row: Sequence[Any]) -> bool:
@@ -902,18 +938,25 @@ class _Core:
         with self.cond:
             if self.error is None:
                 self.error = e
+            if io and not self.io_broken:
+                # Records handed to the MCAP writer since the last flush may sit in a
+                # chunk that never reaches the file: count them lost (at most).
+                self.dropped += self.sink.records - self.sink.records_flushed
             self.io_broken = self.io_broken or io
             self.cond.notify_all()
 
     def process(self, item: tuple[Any, ...]) -> None:
         if self.error is not None:
-            self.dropped += 1
+            self.dropped += _count(item)
             return
         try:
             self.sink.put(item)
         except _RecordError as e:
             self.dropped += e.dropped
             self.fail(e, io=False)
+        except _BatchLost as e:
+            self.dropped += e.dropped
+            self.fail(e.error, io=True)
         except Exception as e:
             self.dropped += 1
             self.fail(e, io=True)
@@ -927,6 +970,9 @@ class _Core:
         except _RecordError as e:  # a pending step batch could not be serialized
             self.dropped += e.dropped
             self.fail(e, io=False)
+        except _BatchLost as e:
+            self.dropped += e.dropped
+            self.fail(e.error, io=True)
         except Exception as e:
             self.fail(e, io=True)
 
@@ -978,6 +1024,9 @@ class _Core:
                 except _RecordError as e:
                     self.dropped += e.dropped
                     self.fail(e, io=False)
+                except _BatchLost as e:
+                    self.dropped += e.dropped
+                    self.fail(e.error, io=True)
                 except Exception as e:
                     self.dropped += 1
                     self.fail(e, io=True)
@@ -1017,9 +1066,14 @@ class _Core:
                         self.dropped += e.dropped
                         self.fail(e, io=False)
                         continue
+                    except _BatchLost as e:
+                        self.dropped += e.dropped
+                        self.fail(e.error, io=True)
                     except Exception as e:
                         self.fail(e, io=True)
                     break
+            if self.io_broken:  # what was still waiting for a batch is lost too
+                self.dropped += self.sink.pending()
         finally:
             if self.owned_file is not None:
                 try:

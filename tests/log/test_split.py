@@ -250,3 +250,27 @@ def test_a_full_disk_with_the_writer_thread_is_a_fault_too(small_disk):
     assert r.truncated and 10 < r.step_count() < len(list(res.steps()))
     want = {(s.flow, s.tick): s for s in res.steps()}
     assert all(want[(s.flow, s.tick)] == s for s in r.steps())
+
+
+def test_a_full_disk_counts_what_it_lost(small_disk):
+    """``dropped`` covers every record the file does not hold (zero silent drops)."""
+    from retriever._edges import Stream
+
+    st = Stream("src.out")
+    w = rlog.LogWriter(small_disk / "w.mcap", ir_json="{}", chunk_size=8192)
+    w.bind([st], [("src", (), [], st, True)])
+    rng = np.random.default_rng(0)
+    n = 0
+    with pytest.raises(LogError, match="No space left on device"):
+        for k in range(100_000):
+            st.append(k << 20, k, rng.integers(0, 255, 512, dtype=np.uint8))
+            rec = (0, k, k << 20, None, (), k, None, None, k, None)
+            n += 1
+            w.record(rec, k, (retriever._codec.encode(st.values[k]),))
+    assert w.take_error() is not None
+    w.close()  # no LogError again: the error was taken
+    stats = w.statistics()
+    r = rlog.open(small_disk / "w.mcap")
+    held = r.step_count() + len(list(r.messages(values=False)))
+    assert r.truncated and held > 0
+    assert held + stats["dropped"] >= 2 * n  # n records, each with its message
