@@ -227,13 +227,12 @@ class _Sink:
         self._layout: bytes | None = None
         self._streams: list[Any] = []
         self._stream_index: dict[int, int] = {}
-        self._flows: list[tuple[int | None, bool]] = []
+        self._flows: list[tuple[int | None, bool, Any]] = []  # out stream index, full, it
         self._cols: list[_Columns | None] = []
         self._col_order: list[int] = []  # streams with pending messages, first come first
         self._recs: list[tuple[Any, ...]] = []
         self._wss: list[int] = []
-        self._hashes: list[Any] = []
-        self._any_hash = False  # some pending row stores an output hash
+        self._hash_at: dict[int, Any] = {}  # pending row -> its output hashes, if stored
         self._rec_batch = 1 if step_batch == 1 else 4 * step_batch
         self._row_packer = msgpack.Packer(use_bin_type=True, default=self._row_default)
         self._dirty = False
@@ -434,7 +433,9 @@ class _Sink:
         index = {id(st): i for i, st in enumerate(streams)}
         self._streams = list(streams)
         self._stream_index = index
-        self._flows = [(None if out is None else index[id(out)], full) for *_, out, full in flows]
+        self._flows = [
+            (None if out is None else index[id(out)], full, out) for *_, out, full in flows
+        ]
         self._cols = [None] * len(streams)
         layout = {
             "streams": [st.name for st in streams],
@@ -484,12 +485,11 @@ class _Sink:
         self._wss.append(wall_start)
         outs = rec[5]
         if outs is None:
-            self._hashes.append(None)
+            pass
         elif type(outs) is int:
-            sidx, full = self._flows[rec[0]]
+            sidx, full, st = self._flows[rec[0]]
             assert sidx is not None
             if values is SCALAR:
-                st = self._streams[sidx]
                 v = st.values[outs]
                 if full and (type(v) is not int or _INT_MIN <= v <= _UINT_MAX):
                     # The common case: the value goes as itself into the batch's values
@@ -500,7 +500,6 @@ class _Sink:
                         self._col_order.append(sidx)
                     cols.rows.append((outs, st.keys[outs], st.ts[outs], rec[8], _IN_VALUES))
                     cols.values.append(v)
-                    self._hashes.append(None)
                     if len(self._recs) >= self._rec_batch:
                         self._emit_records()
                         if self._split_due:
@@ -513,11 +512,8 @@ class _Sink:
                     self._wss.pop()
                     raise _RecordError(f"cannot log {st.name}#{outs}: {e}") from e
             h = self._out(sidx, outs, rec[8], values, 0, full)
-            if h is None:
-                self._hashes.append(None)
-            else:
-                self._hashes.append((h,))
-                self._any_hash = True
+            if h is not None:
+                self._hash_at[len(self._recs) - 1] = [h]
         else:
             index = self._stream_index
             full = self._flows[rec[0]][1]
@@ -525,8 +521,8 @@ class _Sink:
                 self._out(index[id(st)], i, rec[8], values, k, full)
                 for k, (st, i) in enumerate(outs)
             ]
-            self._hashes.append(hashes)
-            self._any_hash = self._any_hash or any(h is not None for h in hashes)
+            if any(h is not None for h in hashes):
+                self._hash_at[len(self._recs) - 1] = hashes
         if len(self._recs) >= self._rec_batch:
             self._emit_records()
             if self._split_due:
@@ -617,25 +613,27 @@ class _Sink:
         recs = self._recs
         if not recs:
             return
-        wss, hashes, any_hash = self._wss, self._hashes, self._any_hash
-        self._recs, self._wss, self._hashes, self._any_hash = [], [], [], False
+        wss, hash_at = self._wss, self._hash_at
+        self._recs, self._wss, self._hash_at = [], [], {}
+        hashes = [hash_at.get(i) for i in range(len(recs))] if hash_at else None
         assert self._layout is not None
         try:
-            body = self._pack_rows(recs, wss, hashes, any_hash)
+            body = self._pack_rows(recs, wss, hashes)
         except Exception as e:
-            ok = [self._row_packable(r, h) for r, h in zip(recs, hashes, strict=True)]
+            hs = hashes or [None] * len(recs)
+            ok = [self._row_packable(r, h) for r, h in zip(recs, hs, strict=True)]
             bad = recs[ok.index(False)] if False in ok else recs[0]
-            if any(ok):
-                for r, w, h, good in zip(recs, wss, hashes, ok, strict=True):
+            if any(ok) and not all(ok):  # write the good rows (all good: the batch failed)
+                for r, w, h, good in zip(recs, wss, hs, ok, strict=True):
                     if good:
                         self._recs.append(r)
                         self._wss.append(w)
-                        self._hashes.append(h)
-                self._any_hash = True
+                        if h is not None:
+                            self._hash_at[len(self._recs) - 1] = h
                 self._emit_records()
             raise _RecordError(
                 f"cannot serialize the step record of flow index {bad[0]} tick {bad[1]}: {e}",
-                dropped=ok.count(False) or len(recs),
+                dropped=len(recs) if all(ok) else ok.count(False),
             ) from e
         data = self._layout + body
         log_time = min(r[2] for r in recs) >> MICRO_BITS
@@ -650,7 +648,7 @@ class _Sink:
         self._batches = (self._batches + 1) & 0xFFFFFFFF
 
     def _pack_rows(
-        self, recs: list[tuple[Any, ...]], wss: list[int], hashes: list[Any], any_hash: bool
+        self, recs: list[tuple[Any, ...]], wss: list[int], hashes: list[Any] | None
     ) -> bytes:
         """The columns of a version-2 step batch (after its layout; docs/log-format.md)."""
         p = self._row_packer
@@ -669,7 +667,7 @@ class _Sink:
         parts += (p.pack("wall_end"), _ints(p, wall_end, "Q"))
         parts += (p.pack("late"), p.pack(None if late.count(None) == n else late))
         parts += (p.pack("wall_start"), _ints(p, wss, "Q"))
-        parts += (p.pack("hashes"), p.pack(hashes if any_hash else None))
+        parts += (p.pack("hashes"), p.pack(hashes))
         return b"".join(parts)
 
     def pending(self) -> int:
@@ -695,6 +693,8 @@ class _Sink:
             # Write the good records, drop (and report) the bad ones.
             good = [r for r in rows if _packable(r)]
             bad = next((r for r in rows if not _packable(r)), rows[0])
+            if len(good) == len(rows):  # every row packs alone: the batch failed
+                good = []
             if good:
                 self._rows = good
                 self._emit_steps()

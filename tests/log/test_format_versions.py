@@ -110,7 +110,7 @@ def _record_log(monkeypatch: pytest.MonkeyPatch, **bad: Any) -> bytes:
     its step batch written with the columns ``bad`` replaced (checksums intact)."""
     from retriever.log import _writer
 
-    def pack_rows(self: Any, recs: Any, wss: Any, hashes: Any, any_hash: Any) -> bytes:
+    def pack_rows(self: Any, recs: Any, wss: Any, hashes: Any) -> bytes:
         cols: dict[str, Any] = {
             "n": len(recs),
             "flow": _u64([r[0] for r in recs]),
