@@ -186,6 +186,7 @@ class Pipeline:
         log_options: dict[str, Any] | None = None,
         max_wait: float | None = None,
         clock: Clock | None = None,
+        log_split: str | None = None,
         keep: str = "all",
         viewer: Any = None,
         deploy: Any = None,
@@ -200,6 +201,8 @@ class Pipeline:
         ``clock`` (live only): the time source, :data:`~retriever.OS_CLOCK` by default — a
         :class:`~retriever.VirtualClock` runs a live backend in virtual time (tests).
         The sim backend is virtual time by construction and takes no clock.
+        ``log_split``: ``"1GB"`` or ``"1h"`` splits the log into parts of that size or
+        log time (docs/log-format.md, "Split logs").
         ``keep``: the records a run keeps in memory — ``"all"`` (default), ``"none"`` or
         ``"last:N"``; with a log the others are read back from it (docs/design.md §7,
         :class:`~retriever.RunResult`). ``viewer`` (live only): a
@@ -209,6 +212,8 @@ class Pipeline:
         from ._result import parse_keep
 
         parse_keep(keep)
+        if log_split is not None:
+            log_options = {**(log_options or {}), "split": log_split}
         runner = get_backend(backend)
         extra = optional_options(runner, backend, keep=keep, viewer=viewer, deploy=deploy)
         ir = self.compile()

@@ -89,6 +89,7 @@ def cmd_run(args: argparse.Namespace, out: TextIO) -> int:
             keep=keep,
             viewer=viewer,
             deploy=args.deploy,
+            log_split=args.log_split,
         )
     finally:
         if viewer is not None:
@@ -236,6 +237,12 @@ def add_commands(sub: Any) -> None:
         metavar="all|none|last:N",
         help="step records kept in memory during the run (default: none with --log, "
         "else last:1, the summary needs no more; all on a backend without keep)",
+    )
+    p.add_argument(
+        "--log-split",
+        default=None,
+        metavar="SIZE_OR_TIME",
+        help="split the log into parts of this size or log time ('1GB', '1h')",
     )
     p.set_defaults(fn=cmd_run, error_exit=EXIT_FAILED, code_exit=EXIT_FAILED)
     setattr(p, "error", _exit_1(p))  # noqa: B010 - argparse calls self.error

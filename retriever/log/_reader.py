@@ -36,13 +36,15 @@ from __future__ import annotations
 import bisect
 import builtins
 import difflib
+import glob
+import hashlib
 import importlib
 import io
 import os
 import struct
 import zlib
 from collections import OrderedDict
-from collections.abc import Collection, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from functools import cached_property
 from typing import IO, Any, NamedTuple, cast
 
@@ -51,9 +53,19 @@ import msgpack
 from .. import _codec
 from .._errors import LogError, LogVersionError
 from .._optional import require
-from .._records import MICRO_MAX, Drop, Fault, Message, StepRecord, is_exact_row, tag_key
+from .._records import (
+    MICRO_BITS,
+    MICRO_MAX,
+    Drop,
+    Fault,
+    Message,
+    StepRecord,
+    is_exact_row,
+    tag_key,
+)
 from . import _format as fmt
 from ._deps import LogUnavailableError, require_mcap
+from ._writer import part_path
 
 __all__ = ["DamagedRange", "LogReader", "LoggedMessage", "open"]
 
@@ -141,9 +153,10 @@ class LoggedMessage(Message):
 # seg == -2 means kept in memory (start indexes the inline list). Step records and the
 # values of small messages (their encoding, without the envelope) are kept, so reading
 # them never re-reads chunks full of camera frames.
-# message: (tag_key, stream, seq, t_ns, wall_ns, logged, seg, start, end)
 # step:    (tag_key, flow, seg, start, end, row)    row -1: one record per MCAP message
-_Msg = tuple[int, str, int, int, int, bool, int, int, int]
+# (tag key, stream, seq, t_ns, wall, logged, seg, a, b, raw): raw when (seg, a, b) holds
+# the value's codec bytes alone rather than a version-1 envelope.
+_Msg = tuple[int, str, int, int, int, bool, int, int, int, bool]
 _Step = tuple[int, str, int, int, int, int]
 
 
@@ -808,9 +821,14 @@ class _Scan:
                 raise ValueError(f"message envelope does not match channel {topic!r}")
             if tag[0] != log_time:
                 raise ValueError("message log time is not its tag time")
+            raw = False
             if value is not None and len(payload) <= _INLINE:
                 seg, a, b = self._keep(value)  # the encoded value alone: no envelope to parse
-            self.messages.append((key, topic, seq, t_ns, pub, value is not None, seg, a, b))
+                raw = True
+            self.messages.append((key, topic, seq, t_ns, pub, value is not None, seg, a, b, raw))
+            return
+        if kind == "messages":
+            self._message_batch(topic, log_time, payload, seg, a)
             return
         d = _decode(payload)
         if kind == "step":
@@ -828,6 +846,13 @@ class _Scan:
                 self.steps.append((_tag_key(row[ti]), row[fi], seg, a, b, i))
             if fields == _STEP_FIELDS and all(map(is_exact_row, rows)):
                 self.exact_batches.add((seg, a))
+        elif kind == "steprows":
+            flows, _, cols = _v2_columns(d)
+            seg, a, b = self._keep(payload)
+            for i, (fi, key) in enumerate(zip(cols["flow"], cols["key"], strict=True)):
+                if not (_is_int(fi) and 0 <= fi < len(flows)):
+                    raise ValueError(f"step row {i}: bad flow index {fi!r}")
+                self.steps.append((key, flows[fi][0], seg, a, b, i))
         elif kind == "fault":
             self.faults.append((_tag_key(d["tag"]), len(self.faults), Fault.from_dict(d)))
         elif kind == "drop":
@@ -836,6 +861,64 @@ class _Scan:
             if not isinstance(d, dict):
                 raise ValueError("stats record is not a dict")
             self.stats.append((log_time, len(self.stats), bytes(payload)))
+
+    def _message_batch(self, topic: str, log_time: int, payload: Buffer, seg: int, at: int) -> None:
+        """A version-2 message batch: one entry per message, each value's bytes kept
+        inline when small, else located in the chunk (or file) for reading later."""
+        cols, data_at, data_len = _columns(payload)
+        seqs = _int_col(cols["seq"], "Q")
+        keys = _key_col(cols["key"])
+        ts, walls = _int_col(cols["t"], "Q"), _int_col(cols["wall"], "Q")
+        sizes = _int_col(cols["size"], "q")
+        scalars = cols["values"]
+        if type(scalars) is not list:
+            raise ValueError(f"message batch on {topic!r}: its values are not an array")
+        k = 0
+        n = len(seqs)
+        if not n or any(len(c) != n for c in (keys, ts, walls, sizes)):
+            raise ValueError(f"message batch on {topic!r} has columns of different lengths")
+        if not all(map(_is_int, (*seqs, *keys, *ts, *walls, *sizes))):
+            raise ValueError(f"message batch on {topic!r} holds a non-integer column value")
+        if keys[0] >> MICRO_BITS != log_time:
+            raise ValueError("message batch log time is not its first tag time")
+        mv = memoryview(payload)
+        off = data_at
+        e: _Msg
+        for j in range(n):
+            key, size = keys[j], sizes[j]
+            if key < 0:
+                raise ValueError(f"bad tag key {key!r}")
+            if size == _IN_VALUES:  # a scalar as itself: its codec bytes are plain msgpack
+                if k >= len(scalars):
+                    raise ValueError(f"message batch on {topic!r}: too few values")
+                s2, a2, b2 = self._keep(_pack_plain(scalars[k]))
+                k += 1
+                e = (key, topic, seqs[j], ts[j], walls[j], True, s2, a2, b2, True)
+            elif size < 0:
+                e = (key, topic, seqs[j], ts[j], walls[j], False, -1, 0, 0, True)
+            else:
+                if off + size > data_at + data_len:
+                    raise ValueError(f"message batch on {topic!r}: sizes exceed its data")
+                if size <= _INLINE or seg == -2:
+                    s2, a2, b2 = self._keep(mv[off : off + size])
+                    e = (key, topic, seqs[j], ts[j], walls[j], True, s2, a2, b2, True)
+                else:
+                    e = (
+                        key,
+                        topic,
+                        seqs[j],
+                        ts[j],
+                        walls[j],
+                        True,
+                        seg,
+                        at + off,
+                        at + off + size,
+                        True,
+                    )
+                off += size
+            self.messages.append(e)
+        if off != data_at + data_len or k != len(scalars):
+            raise ValueError(f"message batch on {topic!r}: sizes do not add up to its data")
 
     def _keep(self, payload: Buffer) -> tuple[int, int, int]:
         self.inline.append(bytes(payload))
@@ -883,20 +966,163 @@ def open(file: str | os.PathLike[str] | IO[bytes], *, salvage: bool = False) -> 
     """Open a field log for reading; see :class:`LogReader`.
 
     ``file`` is a path or a binary file object (read from offset 0, and again later for
-    payloads: keep it open while using the reader). Raises :class:`~retriever.LogError`
-    for anything that is not a readable Retriever log; for damage in the data section
-    the error names the damaged bytes. ``salvage=True`` skips damaged chunks instead
-    (``reader.damaged`` lists them); a damaged header is still an error.
+    payloads: keep it open while using the reader). A split log (``log_split=``) opens
+    as one from its first part or from the directory holding its parts. Raises
+    :class:`~retriever.LogError` for anything that is not a readable Retriever log; for
+    damage in the data section the error names the damaged bytes. ``salvage=True`` skips
+    damaged chunks instead (``reader.damaged`` lists them, in every part); a damaged
+    header is still an error.
     """
     mcap = require_mcap()
+    if isinstance(file, str | os.PathLike) and os.path.isdir(file):
+        return _open_dir(os.fspath(file), mcap, salvage)
     src = _Source(file)
-    if src.file is not None:
-        scan = _scan(src, src.file, mcap, salvage)
-    else:
-        assert src.path is not None
-        with builtins.open(src.path, "rb") as f:
-            scan = _scan(src, f, mcap, salvage)
+    scan = _scan_source(src, mcap, salvage)
+    if src.path is not None and scan.metadata.get(fmt.KEY_PART) == "0":
+        more = _later_parts(src.path)
+        if more:
+            parts = [(src, scan), *((_Source(p), None) for p in more)]
+            return _open_parts(src.path, parts, mcap, salvage)
     return LogReader(src, scan)
+
+
+def _scan_source(src: _Source, mcap: Any, salvage: bool) -> _Scan:
+    if src.file is not None:
+        return _scan(src, src.file, mcap, salvage)
+    assert src.path is not None
+    with builtins.open(src.path, "rb") as f:
+        return _scan(src, f, mcap, salvage)
+
+
+def _later_parts(first: str) -> list[str]:
+    """The files next to ``first`` named as its later parts, in order; LogError if one
+    is missing between them."""
+    root, ext = os.path.splitext(first)
+    found: dict[int, str] = {}
+    for p in glob.glob(f"{glob.escape(root)}.[0-9][0-9][0-9][0-9]{glob.escape(ext)}"):
+        found[int(p[len(root) + 1 : len(root) + 5])] = p
+    for k in range(1, len(found) + 1):
+        if k not in found:
+            raise LogError(
+                f"{first}: part {k} of this split log is missing "
+                f"({part_path(first, k)}); parts {sorted(found)} are there"
+            )
+    return [found[k] for k in sorted(found)]
+
+
+def _open_dir(path: str, mcap: Any, salvage: bool) -> LogReader:
+    """A directory holding one split log's parts (or one log)."""
+    files = sorted(os.path.join(path, f) for f in os.listdir(path) if f.endswith(".mcap"))
+    scanned = [(s, _scan_source(s, mcap, salvage)) for s in map(_Source, files)]
+    runs = {
+        (scan.metadata.get(fmt.KEY_RUN_ID), scan.metadata.get(fmt.KEY_PART) is None)
+        for _, scan in scanned
+    }
+    if not scanned:
+        raise LogError(f"{path}: a directory without a log (no .mcap files)")
+    if len(scanned) == 1 and scanned[0][1].metadata.get(fmt.KEY_PART) is None:
+        return LogReader(*scanned[0])
+    if len(runs) != 1 or next(iter(runs))[1]:
+        raise LogError(
+            f"{path}: holds {len(scanned)} logs that are not the parts of one split log; "
+            f"open one of them ({', '.join(os.path.basename(f) for f in files[:3])}"
+            f"{', ...' if len(files) > 3 else ''})"
+        )
+    by_part = sorted(scanned, key=lambda e: int(e[1].metadata[fmt.KEY_PART]))
+    first = by_part[0][0].path
+    assert first is not None
+    return _open_parts(first, list(by_part), mcap, salvage)
+
+
+def _open_parts(
+    first: str, parts: list[tuple[_Source, _Scan | None]], mcap: Any, salvage: bool
+) -> LogReader:
+    """The parts of a split log as one reader: each part checked as a log of its own,
+    all of one run, numbered 0, 1, ... with the same program."""
+    scans: list[_Scan] = []
+    sizes: list[int] = []
+    for k, (src, scan) in enumerate(parts):
+        if scan is None:
+            scan = _scan_source(src, mcap, salvage)
+        md, md0 = scan.metadata, (scans[0].metadata if scans else scan.metadata)
+        if md.get(fmt.KEY_PART) != str(k) or md.get(fmt.KEY_RUN_ID) != md0.get(fmt.KEY_RUN_ID):
+            raise LogError(
+                f"{src.name}: not part {k} of the split log {first} (its header says part "
+                f"{md.get(fmt.KEY_PART)!r} of run {md.get(fmt.KEY_RUN_ID)!r})"
+            )
+        if md.get(fmt.KEY_IR) != md0.get(fmt.KEY_IR):
+            raise LogError(f"{src.name}: its program differs from the first part's ({first})")
+        scans.append(scan)
+        sizes.append(scan.size)
+    merged = _merge(scans, sizes)
+    return LogReader(_Parts(first, [s for s, _ in parts], sizes), merged)
+
+
+class _Parts(_Source):
+    """The files of a split log read as one address space (part k at its offset)."""
+
+    def __init__(self, name: str, sources: list[_Source], sizes: list[int]) -> None:
+        self.path = None
+        self.file = None
+        self.name = name
+        self.sources = sources
+        self.bases = [sum(sizes[:k]) for k in range(len(sizes))]
+
+    def read_at(self, offset: int, length: int) -> bytes:
+        k = bisect.bisect_right(self.bases, offset) - 1
+        return self.sources[k].read_at(offset - self.bases[k], length)
+
+
+def _merge(scans: list[_Scan], sizes: list[int]) -> _Scan:
+    """One index over the parts' indexes (chunk numbers, inline slots and file offsets
+    shifted to the parts' place)."""
+    m = _Scan.__new__(_Scan)
+    first = scans[0]
+    m.metadata = dict(first.metadata)
+    m.library = first.library
+    m.truncated = any(s.truncated for s in scans)
+    m.chunks, m.inline, m.cache, m.cache_bytes = [], [], OrderedDict(), 0
+    m.exact_batches, m.messages, m.steps = set(), [], []
+    m.faults, m.drops, m.stats, m.kinds = [], [], [], {}
+    m.schemas, m.channels, m.loose, m.undeclared = {}, {}, [], {}
+    m.damaged, m.size = [], sum(sizes)
+    m.cut_at = None
+    base = 0
+    for k, (s, size) in enumerate(zip(scans, sizes, strict=True)):
+        cb, ib = len(m.chunks), len(m.inline)
+
+        def at(
+            seg: int, a: int, b: int, cb: int = cb, ib: int = ib, base: int = base
+        ) -> tuple[int, int, int]:
+            if seg >= 0:
+                return seg + cb, a, b
+            if seg == -2:
+                return seg, a + ib, b
+            return seg, a + base, b + base
+
+        m.chunks += [
+            _Chunk(c.record_offset + base, c.offset + base, c.length, c.compression, c.size, c.crc)
+            for c in s.chunks
+        ]
+        m.inline += s.inline
+        m.exact_batches |= {at(seg, a, 0)[:2] for seg, a in s.exact_batches}
+        m.messages += [(*e[:6], *at(e[6], e[7], e[8]), e[9]) for e in s.messages]
+        m.steps += [(e[0], e[1], *at(e[2], e[3], e[4]), e[5]) for e in s.steps]
+        m.faults += [(key, len(m.faults) + i, f) for i, (key, _, f) in enumerate(s.faults)]
+        m.drops += [(key, len(m.drops) + i, d) for i, (key, _, d) in enumerate(s.drops)]
+        m.stats += [(t, len(m.stats) + i, p) for i, (t, _, p) in enumerate(s.stats)]
+        # channel ids are per part: number them apart (only the topics are used here)
+        m.kinds.update({(k << 16) | ch: v for ch, v in s.kinds.items()})
+        m.schemas.update({(k << 16) | i: v for i, v in s.schemas.items()})
+        m.channels.update({(k << 16) | ch: v for ch, v in s.channels.items()})
+        m.loose += [(at + base, n) for at, n in s.loose]
+        for ch, n in s.undeclared.items():
+            m.undeclared[(k << 16) | ch] = n
+        m.damaged += [d._replace(start=d.start + base, end=d.end + base) for d in s.damaged]
+        if s.truncated and s.cut_at is not None:
+            m.cut_at = s.cut_at + base
+        base += size
+    return m
 
 
 def _scan(src: _Source, f: IO[bytes], mcap: Any, salvage: bool) -> _Scan:
@@ -928,6 +1154,12 @@ class LogReader:
         self._src = src
         self._name = src.name
         self.name: str = src.name  # the path opened, or the file object's ``name``
+        #: the files read: the path, or a split log's parts in order ([] for a file object)
+        self.parts: list[str] = (
+            [s.path for s in src.sources if s.path is not None]
+            if isinstance(src, _Parts)
+            else ([src.path] if src.path is not None else [])
+        )
         md = dict(scan.metadata)
         self.ir_json: str = md.pop(fmt.KEY_IR)
         for key in (fmt.KEY_HEADER_CRC, fmt.KEY_METADATA_CRC):
@@ -959,7 +1191,11 @@ class LogReader:
         self._drops = [d for *_, d in sorted(scan.drops, key=lambda e: e[:2])]
         self._stats = [p for *_, p in sorted(scan.stats, key=lambda e: e[:2])]
         self._streams = sorted(
-            {kind_topic[1] for kind_topic in scan.kinds.values() if kind_topic[0] == "message"}
+            {
+                kind_topic[1]
+                for kind_topic in scan.kinds.values()
+                if kind_topic[0] in ("message", "messages")
+            }
         )
         self._by_id: dict[str, _Msg] | None = None
         self._closed = False
@@ -1039,11 +1275,11 @@ class LogReader:
         decoded (None for an ID-only message; ``value`` is None): for copying logs
         (the dora backend merges its nodes' logs this way)."""
         for e in self._msgs:
-            key, stream, seq, t_ns, wall, logged, seg, a, b = e
+            key, stream, seq, t_ns, wall, logged, seg, a, b, bare = e
             data: bytes | None = None
             if logged:
                 payload = self._payload(seg, a, b)
-                raw = payload if seg == -2 else _envelope(payload)[1]
+                raw = payload if bare else _envelope(payload)[1]
                 if raw is None:
                     raise LogError(f"{self._name}: the value of {stream}#{seq} is missing")
                 data = bytes(raw)
@@ -1145,11 +1381,32 @@ class LogReader:
         batch = self._batch_cache.get(key)
         if batch is None:
             raw = self._decode(seg, a, b)
-            batch = (raw["fields"], raw["rows"], key in self._exact_batches)
+            if "layout" in raw:  # version 2: rows by index, made exact rows here
+                try:
+                    rows = _v2_rows(raw, self._hash_of)
+                except (LookupError, TypeError, ValueError) as e:
+                    raise LogError(f"{self._name}: malformed step rows: {e}") from e
+                batch = (_STEP_FIELDS, rows, True)
+            else:
+                batch = (raw["fields"], raw["rows"], key in self._exact_batches)
             self._batch_cache[key] = batch
             if len(self._batch_cache) > 8:
                 self._batch_cache.popitem(last=False)
         return batch
+
+    def _hash_of(self, mid: str) -> str:
+        """The output hash of message ``mid`` from its logged bytes (``hash_value``
+        of a value that is not a numpy array is the blake2b-64 of its codec bytes)."""
+        if self._by_id is None:
+            self._by_id = {f"{e[1]}#{e[2]}": e for e in self._msgs}
+        e = self._by_id.get(mid)
+        if e is None or not e[5]:
+            raise ValueError(f"the hash of output {mid} is left to its value, which is not logged")
+        payload = self._payload(e[6], e[7], e[8])
+        data = payload if e[9] else _envelope(payload)[1]
+        if data is None:
+            raise ValueError(f"output {mid} has no value to hash")
+        return hashlib.blake2b(data, digest_size=8).hexdigest()
 
     def _step(self, seg: int, a: int, b: int, row: int) -> StepRecord:
         d: Any
@@ -1190,12 +1447,12 @@ class LogReader:
             yield rec.to_row()
 
     def _message(self, e: _Msg, values: bool) -> LoggedMessage:
-        key, stream, seq, t_ns, wall, logged, seg, a, b = e
+        key, stream, seq, t_ns, wall, logged, seg, a, b, bare = e
         value = None
         if values and logged:
             payload = self._payload(seg, a, b)
             try:
-                raw = payload if seg == -2 else _envelope(payload)[1]
+                raw = payload if bare else _envelope(payload)[1]
                 if raw is None:
                     raise ValueError("the value recorded at open is missing")
                 value = _decode(raw)
@@ -1207,6 +1464,241 @@ class LogReader:
 
 
 _STEP_FIELDS = list(StepRecord.FIELDS)
+
+
+_IN_VALUES = -2  # a version-2 message batch's size of a value in its values array
+
+
+def _pack_plain(value: Any) -> bytes:
+    """The codec bytes of a scalar from a batch's values array (plain msgpack)."""
+    if type(value) not in (int, float, str, bool, type(None)):
+        raise ValueError(f"a message batch's values array holds {type(value).__name__}")
+    return bytes(msgpack.packb(value, use_bin_type=True))
+
+
+def _columns(payload: Buffer) -> tuple[dict[str, Any], int, int]:
+    """A version-2 message batch's columns, and where its ``data`` bytes start and how
+    many there are (the data is not copied)."""
+    mv = memoryview(payload)
+    for prefix in (min(len(mv), 1 << 16), len(mv)):
+        u = msgpack.Unpacker(raw=False)
+        u.feed(mv[:prefix])
+        try:
+            if u.read_map_header() != len(fmt.MESSAGE_COLUMNS):
+                raise ValueError("message batch is not a map of its columns")
+            cols: dict[str, Any] = {}
+            for name in fmt.MESSAGE_COLUMNS[:-1]:
+                if u.unpack() != name:
+                    raise ValueError("message batch columns are not in the version-2 order")
+                col = u.unpack()
+                if type(col) not in (list, bytes):
+                    raise ValueError(f"message batch column {name!r} is not an array")
+                cols[name] = col
+            if u.unpack() != "data":
+                raise ValueError("message batch lacks its data")
+            at = u.tell()
+        except msgpack.OutOfData:
+            continue
+        hdr = {0xC4: 2, 0xC5: 3, 0xC6: 5}.get(mv[at]) if at < len(mv) else None
+        if hdr is None:
+            raise ValueError("message batch data is not bytes")
+        size = int.from_bytes(mv[at + 1 : at + hdr], "big")
+        if at + hdr + size != len(mv):
+            raise ValueError("message batch data does not end the payload")
+        return cols, at + hdr, size
+    raise ValueError("message batch is cut short")
+
+
+def _int_col(col: Any, code: str) -> list[Any]:
+    """A version-2 integer column: little-endian 64-bit values (``code`` "Q"/"q") as
+    bytes, or an array of the values."""
+    if type(col) is bytes:
+        if len(col) % 8:
+            raise ValueError("an integer column is not a whole number of 64-bit values")
+        return list(struct.unpack(f"<{len(col) // 8}{code}", col))
+    if type(col) is list:
+        return col
+    raise ValueError(f"bad column {col!r:.80}")
+
+
+def _key_col(col: Any) -> list[int]:
+    """A version-2 tag-key column: uint64 keys as bytes, or an array of [t_ns, m]."""
+    if type(col) is list:
+        return [_tag_key(tag) for tag in col]
+    return _int_col(col, "Q")
+
+
+_V2_COLUMNS = (
+    "flow",
+    "tick",
+    "key",
+    "skipped",
+    "sels",
+    "outs",
+    "events",
+    "detail",
+    "wall_end",
+    "late",
+    "wall_start",
+    "hashes",
+)
+
+
+def _v2_columns(d: Any) -> tuple[list[Any], int, dict[str, list[Any]]]:
+    """A version-2 step batch, checked: its layout's flows, its row count and its
+    columns as lists of ``n`` values (None columns as lists of None). ValueError
+    otherwise."""
+    if not isinstance(d, dict) or list(d.get("fields") or ()) != list(fmt.RECORD_FIELDS):
+        raise ValueError("step rows without the version-2 record fields")
+    layout, n = d.get("layout"), d.get("n")
+    if not isinstance(layout, dict) or type(n) is not int or n < 0:
+        raise ValueError("step rows without a layout or a row count")
+    if sorted(d) != sorted(("layout", "fields", "n", *_V2_COLUMNS)):
+        raise ValueError(f"step rows with columns {sorted(d)}")
+    streams, flows = layout.get("streams"), layout.get("flows")
+    if type(streams) is not list or not all(type(x) is str for x in streams):
+        raise ValueError("step rows layout: bad stream names")
+    if type(flows) is not list:
+        raise ValueError("step rows layout: bad flows")
+    ns = len(streams)
+    for f in flows:
+        ok = (
+            type(f) is list
+            and len(f) == 4
+            and type(f[0]) is str
+            and type(f[1]) is list
+            and type(f[2]) is list
+            and len(f[1]) == len(f[2])
+            and all(type(p) is str for p in f[1])
+            and all(_is_int(i) and 0 <= i < ns for i in f[2])
+            and (f[3] is None or (_is_int(f[3]) and 0 <= f[3] < ns))
+        )
+        if not ok:
+            raise ValueError(f"step rows layout: bad flow entry {f!r}")
+    cols: dict[str, list[Any]] = {}
+    for name in _V2_COLUMNS:
+        col = d[name]
+        if name == "key":
+            col = _key_col(col)
+        elif name in ("flow", "tick", "outs", "wall_end", "wall_start"):
+            col = _int_col(col, "Q")
+        elif col is None and name in ("skipped", "events", "detail", "late", "hashes"):
+            col = [None] * n
+        elif type(col) is not list:
+            raise ValueError(f"step rows column {name!r} is not an array")
+        if len(col) != n:
+            raise ValueError(f"step rows column {name!r} has {len(col)} values, not {n}")
+        cols[name] = col
+    return flows, n, cols
+
+
+def _v2_ids(prefix: str, sel: Any) -> list[str]:
+    if sel is None:
+        return []
+    if type(sel) is int:
+        return [f"{prefix}{sel}"]
+    if type(sel) is dict:
+        a, b = sel["range"]
+        if not (_is_int(a) and _is_int(b)):
+            raise ValueError(f"bad range selection {sel!r}")
+        return [f"{prefix}{i}" for i in range(a, b)]
+    if type(sel) is list and all(type(i) is int for i in sel):
+        return [f"{prefix}{i}" for i in sel]
+    raise ValueError(f"bad selection {sel!r}")
+
+
+def _str_list(x: Any, what: str) -> list[str]:
+    if x is None:
+        return []
+    if type(x) is list and all(type(v) is str for v in x):
+        return x
+    raise ValueError(f"bad {what} {x!r}")
+
+
+def _v2_rows(d: dict[str, Any], hash_of: Callable[[str], str]) -> list[list[Any]]:
+    """A version-2 step batch as exact version-1 rows (``StepRow`` order, IDs as
+    strings, hashes as hex; ``hash_of(id)`` gives an output's hash the row leaves to
+    the logged value). Raises ValueError/TypeError/LookupError if malformed."""
+    flows, _, c = _v2_columns(d)
+    prefixes = [f"{name}#" for name in d["layout"]["streams"]]
+    # Per flow: name, ports with the ID prefix of the stream each reads, out prefix.
+    plan = [
+        (
+            name,
+            list(zip(ports, [prefixes[i] for i in ins], strict=True)),
+            None if o is None else prefixes[o],
+        )
+        for name, ports, ins, o in flows
+    ]
+    for name in ("skipped", "detail", "late", "events"):  # checked once per column
+        kind = str if name == "skipped" else dict if name == "detail" else list
+        if not all(x is None or type(x) is kind for x in c[name]):
+            raise ValueError(f"step rows column {name!r} holds a value of the wrong type")
+    for name in ("tick", "wall_start", "wall_end"):
+        if not all(map(_is_int, c[name])):
+            raise ValueError(f"step rows column {name!r} holds a non-integer")
+    out: list[list[Any]] = []
+    append = out.append
+    for fi, tick, key, skipped, sels, outs, events, detail, we, late, ws, hashes in zip(
+        c["flow"],
+        c["tick"],
+        c["key"],
+        c["skipped"],
+        c["sels"],
+        c["outs"],
+        c["events"],
+        c["detail"],
+        c["wall_end"],
+        c["late"],
+        c["wall_start"],
+        c["hashes"],
+        strict=True,
+    ):
+        name, ports, out_prefix = plan[fi]
+        if type(sels) is not list or len(sels) != len(ports):
+            raise ValueError(f"step of {name!r}: {len(ports)} ports but selections {sels!r}")
+        consumed = {
+            p: [f"{pre}{sel}"] if type(sel) is int else _v2_ids(pre, sel)
+            for (p, pre), sel in zip(ports, sels, strict=True)
+        }
+        if outs is None:
+            ids: list[str] = []
+        elif type(outs) is int:
+            if out_prefix is None:
+                raise ValueError(f"step of {name!r}: an output index but no out stream")
+            ids = [f"{out_prefix}{outs}"]
+        else:
+            ids = [f"{prefixes[si]}{i}" for si, i in outs]
+        if hashes is None:
+            hexes = [hash_of(mid) for mid in ids]
+        elif type(hashes) is list and len(hashes) == len(ids):
+            hexes = []
+            for h, mid in zip(hashes, ids, strict=True):
+                if h is None:
+                    hexes.append(hash_of(mid))
+                elif type(h) is bytes and len(h) == 8:
+                    hexes.append(h.hex())
+                else:
+                    raise ValueError(f"step of {name!r}: bad output hash {h!r}")
+        else:
+            raise ValueError(f"step of {name!r}: {len(ids)} outputs but hashes {hashes!r}")
+        append(
+            [
+                name,
+                tick,
+                [key >> MICRO_BITS, key & MICRO_MAX],
+                consumed,
+                ids,
+                hexes,
+                skipped,
+                [] if late is None else _str_list(late, "late ports"),
+                ws,
+                we,
+                [] if events is None else _str_list(events, "events"),
+                detail,
+            ]
+        )
+    return out
 
 
 def _flow_filter(flow: str | Collection[str] | None) -> Collection[str] | None:

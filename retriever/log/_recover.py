@@ -135,6 +135,12 @@ def recover(
         raise LogError(f"{dst}: is the log being recovered; write the fixed log elsewhere")
     mcap = require_mcap()
     reader = open_log(src, salvage=True)
+    if len(reader.parts) > 1:  # each part is an MCAP file of its own
+        reader.close()
+        raise LogError(
+            f"{src}: is the first of {len(reader.parts)} parts of a split log; recover "
+            "each damaged part on its own (a part is a complete MCAP file)"
+        )
     try:
         rec = Recovery(src, dst, list(reader.damaged), reader.cut_at, reader.size)
         rec.undeclared = dict(reader.undeclared)

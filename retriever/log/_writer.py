@@ -9,7 +9,9 @@ Guarantees:
 - Nothing is dropped silently. Records queue without limit except bulk message values
   (>= 4 KiB), which stop the caller once ``max_pending_bytes`` are waiting
   (backpressure, counted in :meth:`LogWriter.statistics`). Records that could not be
-  written after a failure are counted as ``dropped``.
+  written after a failure are counted as ``dropped``; after an I/O failure that also
+  counts every record not yet flushed when it happened (the file holds what was
+  flushed, and perhaps some more), so ``dropped`` is then an upper bound.
 - An error on the writer thread (disk full, an unserializable step record) is raised as
   :class:`~retriever.LogError` from the original on the next call and by ``close()``;
   the writer stops writing at that point.
@@ -27,25 +29,29 @@ thread: do not mutate them after logging.
 from __future__ import annotations
 
 import collections
+import hashlib
 import importlib.metadata
 import json
 import math
 import os
 import platform
+import re
 import stat
+import struct
 import sys
 import threading
 import weakref
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import IO, Any
 
 import msgpack
+import numpy as np
 
 from .. import _codec
 from .._errors import ConfigError, LogError
 from .._osclock import monotonic_ns
-from .._records import MICRO_BITS, MICRO_MAX, Drop, Fault, Message, RawMessage, StepRecord
+from .._records import MICRO_BITS, MICRO_MAX, Drop, Fault, Message, StepRecord
 from . import _format as fmt
 from ._deps import require_mcap
 
@@ -58,8 +64,19 @@ _BIG = 4096  # message values at least this large count against max_pending_byte
 _DRAIN = 0.02  # seconds between the writer thread's passes over the queue
 _U64 = 1 << 64
 
+_SCALARS = frozenset({int, float, str, bool, bytes, type(None)})
+_blake2b = hashlib.blake2b
+_INT_MIN, _UINT_MAX = -(1 << 63), (1 << 64) - 1  # the ints msgpack writes
+_IN_VALUES = -2  # a message batch's size for a value in its values array
+
+#: ``LogWriter.record``'s ``values`` for a step whose one output is a scalar (int, float,
+#: str, bool, None): the writer takes it from the stream as it is.
+SCALAR: Any = object()
+_NEVER = 1 << 256  # a tag key beyond any
+_MSG_BATCH_BYTES = 64 << 10  # a stream's message batch is written once its values reach this
+
 # Queue item kinds (first tuple element).
-_MSG, _STEP, _RAW, _FAULT, _DROP, _STATS = range(6)
+_MSG, _STEP, _REC, _FAULT, _DROP, _STATS = range(6)
 _STOP = object()
 
 
@@ -102,11 +119,56 @@ class _RecordError(Exception):
         self.dropped = dropped
 
 
+class _BatchLost(Exception):
+    """Writing a batch failed (I/O); ``dropped`` records went with it (counted here, so
+    not again for the item that triggered it)."""
+
+    def __init__(self, error: BaseException, dropped: int) -> None:
+        super().__init__(str(error))
+        self.error = error
+        self.dropped = dropped
+
+
 class _FlushRequest:
     __slots__ = ("done",)
 
     def __init__(self) -> None:
         self.done = threading.Event()
+
+
+_SIZES = {"b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12}
+_SIZES.update({"kib": 1 << 10, "mib": 1 << 20, "gib": 1 << 30, "tib": 1 << 40})
+_TIMES = {"s": 10**9, "min": 60 * 10**9, "h": 3600 * 10**9, "d": 86400 * 10**9}
+
+
+def parse_split(text: Any) -> tuple[str, int]:
+    """``"1GB"`` -> ``("bytes", 10**9)``, ``"1h"`` -> ``("time", 3600 * 10**9)`` (ns of
+    log time); units B, KB, MB, GB, TB, KiB .. TiB, s, min, h, d."""
+    m = (
+        re.fullmatch(r"\s*([0-9]+(?:\.[0-9]*)?)\s*([A-Za-z]+)\s*", text)
+        if isinstance(text, str)
+        else None
+    )
+    unit = m.group(2).lower() if m else ""
+    if m is None or (unit not in _SIZES and unit not in _TIMES):
+        raise ConfigError(
+            f"log_split: expected a size like '1GB' or '500MiB' or a log time like '1h' or "
+            f"'30min', got {text!r}"
+        )
+    kind = "bytes" if unit in _SIZES else "time"
+    limit = round(float(m.group(1)) * (_SIZES.get(unit) or _TIMES[unit]))
+    if limit <= 0:
+        raise ConfigError(f"log_split: must be more than zero, got {text!r}")
+    return kind, limit
+
+
+def part_path(path: str, k: int) -> str:
+    """Where part ``k`` of a split log whose first part is ``path`` goes
+    (``run.mcap``, ``run.0001.mcap``, ``run.0002.mcap``, ...)."""
+    if k == 0:
+        return path
+    root, ext = os.path.splitext(path)
+    return f"{root}.{k:04d}{ext or '.mcap'}"
 
 
 def _resolve_compression(name: str) -> str:
@@ -133,36 +195,46 @@ class _Sink:
         compression: str,
         fsync: bool,
         step_batch: int,
+        split: tuple[str, int] | None = None,
+        path: str | None = None,
     ) -> None:
         w = mcap.writer
-        ctype = {
+        self._ctype = {
             "none": w.CompressionType.NONE,
             "lz4": w.CompressionType.LZ4,
             "zstd": w.CompressionType.ZSTD,
         }[compression]
         self._mcap = mcap
-        self._stream = stream
-        self._w = w.Writer(
-            stream,
-            chunk_size=chunk_size,
-            compression=ctype,
-            enable_crcs=True,
-            enable_data_crcs=True,
-        )
-        self._fd: int | None = None
-        if fsync:
-            try:
-                fd = stream.fileno()
-                if stat.S_ISREG(os.fstat(fd).st_mode):
-                    self._fd = fd
-            except (AttributeError, OSError, ValueError):
-                self._fd = None  # memory buffers and pipes have nothing to fsync
+        self._chunk_size = chunk_size
+        self._fsync = fsync
+        self._open(stream)
+        # Splitting into parts (LogWriter split=): by file bytes or by log time (ns).
+        self._split = split
+        self._path = path
+        self._split_due = False
+        self._part_t0: int | None = None
+        # Record path: the tag key from which a record starts the next part (time split).
+        self._split_key = 0 if split is not None and split[0] == "time" else _NEVER
+        self._metadata: dict[str, str] = {}
+        self.parts: list[str] = [] if path is None else [path]
         self._step_batch = step_batch
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._rows: list[Sequence[Any]] = []
         self._batches = 0
         self._packer = msgpack.Packer(use_bin_type=True)
+        # Version-2 record path (bind / record): see LogWriter.record.
+        self._layout: bytes | None = None
+        self._streams: list[Any] = []
+        self._stream_index: dict[int, int] = {}
+        self._flows: list[tuple[int | None, bool, Any]] = []  # out stream index, full, it
+        self._cols: list[_Columns | None] = []
+        self._col_order: list[int] = []  # streams with pending messages, first come first
+        self._recs: list[tuple[Any, ...]] = []
+        self._wss: list[int] = []
+        self._hash_at: dict[int, Any] = {}  # pending row -> its output hashes, if stored
+        self._rec_batch = 1 if step_batch == 1 else 4 * step_batch
+        self._row_packer = msgpack.Packer(use_bin_type=True, default=self._row_default)
         self._dirty = False
         self.records = 0
         self.records_flushed = 0
@@ -171,7 +243,62 @@ class _Sink:
         self.flushes = 0
         self.counts = {"messages": 0, "steps": 0, "faults": 0, "drops": 0, "stats": 0}
 
+    def _open(self, stream: IO[bytes]) -> None:
+        """Start an MCAP writer on ``stream`` (the file, or the next part)."""
+        self._stream = stream
+        self._w = self._mcap.writer.Writer(
+            stream,
+            chunk_size=self._chunk_size,
+            compression=self._ctype,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._fd: int | None = None
+        if self._fsync:
+            try:
+                fd = stream.fileno()
+                if stat.S_ISREG(os.fstat(fd).st_mode):
+                    self._fd = fd
+            except (AttributeError, OSError, ValueError):
+                self._fd = None  # memory buffers and pipes have nothing to fsync
+
+    def _check_split(self, log_time: int) -> None:
+        """After a write: is the part full (bytes) or long enough (log time)?"""
+        kind, limit = self._split  # type: ignore[misc]
+        if kind == "bytes":
+            self._split_due = self._stream.tell() >= limit
+        elif self._part_t0 is None:
+            self._part_t0 = log_time
+        else:
+            self._split_due = log_time - self._part_t0 >= limit
+
+    def rotate(self) -> None:
+        """Close this part (a complete MCAP file) and continue in the next one, which
+        starts with the same header (``part`` = its number)."""
+        self._split_due = False
+        self._emit_records()
+        self._emit_steps()
+        self._w.finish()
+        self._stream.flush()
+        if self._fd is not None:
+            os.fsync(self._fd)
+        assert self._path is not None
+        path = part_path(self._path, len(self.parts))
+        stream = open(path, "wb")  # noqa: SIM115 - closed at the next part or by close()
+        self._stream.close()
+        self.parts.append(path)
+        self._open(stream)
+        self._schemas = {}
+        self._channels = {}
+        self._part_t0 = None
+        if self._split_key != _NEVER:
+            self._split_key = 0
+        md = dict(self._metadata)
+        md[fmt.KEY_PART] = str(len(self.parts) - 1)
+        self.start(md)
+
     def start(self, metadata: dict[str, str]) -> None:
+        self._metadata = metadata
         mcap = self._mcap
         library = f"retriever/{metadata['retriever_version']} {mcap.writer.LIBRARY_IDENTIFIER}"
         rb = mcap.data_stream.RecordBuilder()
@@ -187,10 +314,10 @@ class _Sink:
         self.flush()  # the header is on disk before the first record
 
     def _channel(self, topic: str, schema: str) -> int:
-        ch = self._channels.get(topic)
+        ch = self._channels.get(topic if schema == fmt.SCHEMA_MESSAGE else f"{schema}:{topic}")
         if ch is None:
             ch = self._w.register_channel(topic, fmt.MESSAGE_ENCODING, self._schemas[schema])
-            self._channels[topic] = ch
+            self._channels[topic if schema == fmt.SCHEMA_MESSAGE else f"{schema}:{topic}"] = ch
         return ch
 
     def _add(
@@ -207,6 +334,8 @@ class _Sink:
         """Write one MCAP message holding ``n`` records of ``kind``."""
         ch = self._channel(topic, schema)
         self._w.add_message(ch, log_time=log_time, data=data, publish_time=wall, sequence=seq)
+        if self._split is not None:
+            self._check_split(log_time)
         self.payload_bytes += len(data)
         self.records += n
         self.counts[kind] += n
@@ -216,15 +345,8 @@ class _Sink:
         kind = item[0]
         if kind == _MSG:
             self._message(*item[1:])
-        elif kind == _RAW:
-            _, convert, raw, values = item
-            try:
-                messages, row = convert(raw, values)
-            except Exception as e:
-                raise _RecordError(f"cannot convert a step record: {e}") from e
-            for m in messages:
-                self._message(*m)
-            self._row(row)
+        elif kind == _REC:
+            self._record(item[1], item[2], item[3])
         elif kind == _STEP:
             rec = item[1]
             t, m = rec.tag
@@ -275,6 +397,10 @@ class _Sink:
         if ch is None:
             ch = self._channel(stream, fmt.SCHEMA_MESSAGE)
         self._w.add_message(ch, log_time=t, data=data, publish_time=wall, sequence=seq & 0xFFFFFFFF)
+        if self._split is not None:
+            self._check_split(t)
+            if self._split_due:
+                self.rotate()
         self.payload_bytes += len(data)
         self.records += 1
         self.counts["messages"] += 1
@@ -294,6 +420,267 @@ class _Sink:
         self._rows.append(row)
         if len(self._rows) >= self._step_batch:
             self._emit_steps()
+            if self._split_due:
+                self.rotate()
+
+    # -- version-2 record path ------------------------------------------------------
+
+    def bind(self, streams: Sequence[Any], flows: Sequence[tuple[Any, ...]]) -> None:
+        """The run's layout: ``streams`` (objects with ``name``, ``keys``, ``ts``,
+        ``values``), and per flow index ``(name, port names, input stream per port,
+        out stream or None, log values in full)``, streams given as objects of
+        ``streams``."""
+        index = {id(st): i for i, st in enumerate(streams)}
+        self._streams = list(streams)
+        self._stream_index = index
+        self._flows = [
+            (None if out is None else index[id(out)], full, out) for *_, out, full in flows
+        ]
+        self._cols = [None] * len(streams)
+        layout = {
+            "streams": [st.name for st in streams],
+            "flows": [
+                [
+                    name,
+                    list(ports),
+                    [index[id(st)] for st in ins],
+                    None if out is None else index[id(out)],
+                ]
+                for name, ports, ins, out, _ in flows
+            ],
+        }
+        self._layout = (
+            b"\x8f"  # a map of 15 entries: layout, fields, n and 12 columns
+            + self._packer.pack("layout")
+            + self._packer.pack(layout)
+            + self._packer.pack("fields")
+            + self._packer.pack(list(fmt.RECORD_FIELDS))
+            + self._packer.pack("n")
+        )
+
+    def _row_default(self, obj: Any) -> Any:
+        """msgpack's hook for the two non-plain things a record holds: a stream in
+        ``outs`` (written as its index) and a ``range`` selection (``{"range": [a, b]}``)."""
+        if type(obj) is range and obj.step == 1:
+            return {"range": [obj.start, obj.stop]}
+        i = self._stream_index.get(id(obj))
+        if i is not None:
+            return i
+        if isinstance(obj, range):
+            return list(obj)
+        raise TypeError(f"cannot serialize {type(obj).__qualname__} in a step record")
+
+    def _split_at(self, key: int) -> None:
+        """A record at tag key ``key`` reached the time split: start the part there."""
+        if self._part_t0 is not None:
+            self.rotate()
+        self._part_t0 = t0 = key >> MICRO_BITS
+        assert self._split is not None
+        self._split_key = (t0 + self._split[1]) << MICRO_BITS
+
+    def _record(self, rec: tuple[Any, ...], wall_start: int, values: Any) -> None:
+        if rec[2] >= self._split_key:
+            self._split_at(rec[2])
+        self._recs.append(rec)
+        self._wss.append(wall_start)
+        outs = rec[5]
+        if outs is None:
+            pass
+        elif type(outs) is int:
+            sidx, full, st = self._flows[rec[0]]
+            assert sidx is not None
+            if values is SCALAR:
+                v = st.values[outs]
+                if full and (type(v) is not int or _INT_MIN <= v <= _UINT_MAX):
+                    # The common case: the value goes as itself into the batch's values
+                    # array; its hash is the reader's to compute from it.
+                    cols = self._cols[sidx]
+                    if cols is None:
+                        cols = self._cols[sidx] = _Columns()
+                        self._col_order.append(sidx)
+                    cols.rows.append((outs, st.keys[outs], st.ts[outs], rec[8], _IN_VALUES))
+                    cols.values.append(v)
+                    if len(self._recs) >= self._rec_batch:
+                        self._emit_records()
+                        if self._split_due:
+                            self.rotate()
+                    return
+                try:
+                    values = (_codec.encode(v),)
+                except TypeError as e:
+                    self._recs.pop()
+                    self._wss.pop()
+                    raise _RecordError(f"cannot log {st.name}#{outs}: {e}") from e
+            h = self._out(sidx, outs, rec[8], values, 0, full)
+            if h is not None:
+                self._hash_at[len(self._recs) - 1] = [h]
+        else:
+            index = self._stream_index
+            full = self._flows[rec[0]][1]
+            hashes = [
+                self._out(index[id(st)], i, rec[8], values, k, full)
+                for k, (st, i) in enumerate(outs)
+            ]
+            if any(h is not None for h in hashes):
+                self._hash_at[len(self._recs) - 1] = hashes
+        if len(self._recs) >= self._rec_batch:
+            self._emit_records()
+            if self._split_due:
+                self.rotate()
+
+    def _out(self, sidx: int, i: int, wall: int, values: Any, k: int, full: bool) -> bytes | None:
+        """Output ``k`` of a step (message ``i`` of stream ``sidx``): its message queued
+        in its stream's batch (unless ``values`` is None: the caller logged it), and its
+        hash (8 bytes, as ``_codec.hash_value``) — None when it is the blake2b of the
+        value bytes the log holds, which the reader computes from them."""
+        st = self._streams[sidx]
+        if values is None:
+            return bytes.fromhex(_codec.hash_value(st.values[i]))
+        data = values[k]
+        cols = self._cols[sidx]
+        if cols is None:
+            cols = self._cols[sidx] = _Columns()
+            self._col_order.append(sidx)
+        value = st.values[i]
+        t = type(value)
+        if full and data is not None:
+            cols.rows.append((i, st.keys[i], st.ts[i], wall, len(data)))
+            cols.data.append(data)
+            cols.nbytes += len(data)
+            if cols.nbytes >= _MSG_BATCH_BYTES:
+                self._emit_messages(sidx)
+            if t in _SCALARS or not (t is np.ndarray or isinstance(value, np.generic)):
+                return None  # hash_value hashes the codec bytes, which the log holds
+            return bytes.fromhex(_codec.hash_value(value))
+        cols.rows.append((i, st.keys[i], st.ts[i], wall, -1))
+        if data is not None and (
+            t in _SCALARS or not (t is np.ndarray or isinstance(value, np.generic))
+        ):
+            return _blake2b(data, digest_size=8).digest()
+        return bytes.fromhex(_codec.hash_value(value))
+
+    def _emit_messages(self, sidx: int) -> None:
+        cols = self._cols[sidx]
+        if cols is None:
+            return
+        self._cols[sidx] = None
+        self._col_order.remove(sidx)
+        seq, key, t, wall, size = zip(*cols.rows, strict=True)
+        p = self._packer
+        data = b"".join(
+            (
+                b"\x87",
+                p.pack("seq"),
+                _ints(p, seq, "Q"),
+                p.pack("key"),
+                _keys(p, key),
+                p.pack("t"),
+                _ints(p, t, "Q"),
+                p.pack("wall"),
+                _ints(p, wall, "Q"),
+                p.pack("size"),
+                _ints(p, size, "q"),
+                p.pack("values"),
+                p.pack(cols.values),
+                p.pack("data"),
+                p.pack(b"".join(cols.data)),
+            )
+        )
+        n = len(seq)
+        ch = self._channel(self._streams[sidx].name, fmt.SCHEMA_MESSAGES)
+        try:
+            self._w.add_message(
+                ch,
+                log_time=key[0] >> MICRO_BITS,
+                data=data,
+                publish_time=wall[0],
+                sequence=seq[0] & 0xFFFFFFFF,
+            )
+        except Exception as e:
+            raise _BatchLost(e, n) from e
+        if self._split is not None:
+            self._check_split(key[0] >> MICRO_BITS)
+        self.payload_bytes += len(data)
+        self.records += n
+        self.counts["messages"] += n
+        self._dirty = True
+
+    def _emit_records(self) -> None:
+        """Write the pending messages of every stream, then the pending step rows (a
+        message is in the file before the row of the step that output it)."""
+        while self._col_order:
+            self._emit_messages(self._col_order[0])
+        recs = self._recs
+        if not recs:
+            return
+        wss, hash_at = self._wss, self._hash_at
+        self._recs, self._wss, self._hash_at = [], [], {}
+        hashes = [hash_at.get(i) for i in range(len(recs))] if hash_at else None
+        assert self._layout is not None
+        try:
+            body = self._pack_rows(recs, wss, hashes)
+        except Exception as e:
+            hs = hashes or [None] * len(recs)
+            ok = [self._row_packable(r, h) for r, h in zip(recs, hs, strict=True)]
+            bad = recs[ok.index(False)] if False in ok else recs[0]
+            if any(ok) and not all(ok):  # write the good rows (all good: the batch failed)
+                for r, w, h, good in zip(recs, wss, hs, ok, strict=True):
+                    if good:
+                        self._recs.append(r)
+                        self._wss.append(w)
+                        if h is not None:
+                            self._hash_at[len(self._recs) - 1] = h
+                self._emit_records()
+            raise _RecordError(
+                f"cannot serialize the step record of flow index {bad[0]} tick {bad[1]}: {e}",
+                dropped=len(recs) if all(ok) else ok.count(False),
+            ) from e
+        data = self._layout + body
+        log_time = min(r[2] for r in recs) >> MICRO_BITS
+        wall = min(wss)
+        seq = self._batches
+        try:
+            self._add(
+                "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEP_ROWS, log_time, wall, seq, data, len(recs)
+            )
+        except Exception as e:
+            raise _BatchLost(e, len(recs)) from e
+        self._batches = (self._batches + 1) & 0xFFFFFFFF
+
+    def _pack_rows(
+        self, recs: list[tuple[Any, ...]], wss: list[int], hashes: list[Any] | None
+    ) -> bytes:
+        """The columns of a version-2 step batch (after its layout; docs/log-format.md)."""
+        p = self._row_packer
+        n = len(recs)
+        flow, tick, key, skipped, sels, outs, events, detail, wall_end, late = zip(
+            *recs, strict=True
+        )
+        parts = [p.pack(n)]
+        parts += (p.pack("flow"), _ints(p, flow, "Q"), p.pack("tick"), _ints(p, tick, "Q"))
+        parts += (p.pack("key"), _keys(p, key))
+        parts += (p.pack("skipped"), p.pack(None if skipped.count(None) == n else skipped))
+        parts += (p.pack("sels"), p.pack(sels))
+        parts += (p.pack("outs"), _ints(p, outs, "Q"))
+        for name, col in (("events", events), ("detail", detail)):
+            parts += (p.pack(name), p.pack(None if col.count(None) == n else col))
+        parts += (p.pack("wall_end"), _ints(p, wall_end, "Q"))
+        parts += (p.pack("late"), p.pack(None if late.count(None) == n else late))
+        parts += (p.pack("wall_start"), _ints(p, wss, "Q"))
+        parts += (p.pack("hashes"), p.pack(hashes))
+        return b"".join(parts)
+
+    def pending(self) -> int:
+        """Records taken but not yet in a batch written to the file."""
+        msgs = sum(len(c.rows) for c in self._cols if c is not None)
+        return len(self._recs) + len(self._rows) + msgs
+
+    def _row_packable(self, rec: tuple[Any, ...], hashes: Any) -> bool:
+        try:
+            self._row_packer.pack((rec, hashes))
+        except Exception:
+            return False
+        return True
 
     def _emit_steps(self) -> None:
         rows = self._rows
@@ -306,6 +693,8 @@ class _Sink:
             # Write the good records, drop (and report) the bad ones.
             good = [r for r in rows if _packable(r)]
             bad = next((r for r in rows if not _packable(r)), rows[0])
+            if len(good) == len(rows):  # every row packs alone: the batch failed
+                good = []
             if good:
                 self._rows = good
                 self._emit_steps()
@@ -316,11 +705,19 @@ class _Sink:
         log_time = min(r[2][0] for r in rows)
         wall = min(r[8] for r in rows)
         seq = self._batches
-        self._add("steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEPS, log_time, wall, seq, data, len(rows))
+        try:
+            self._add(
+                "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEPS, log_time, wall, seq, data, len(rows)
+            )
+        except Exception as e:
+            raise _BatchLost(e, len(rows)) from e
         self._batches = (self._batches + 1) & 0xFFFFFFFF
 
     def flush(self) -> None:
+        self._emit_records()
         self._emit_steps()
+        if self._split_due:
+            self.rotate()
         if not self._dirty:
             return
         self._w.flush()
@@ -330,8 +727,12 @@ class _Sink:
         self.flushes += 1
         self.records_flushed = self.records
         self.file_bytes = self._stream.tell()
+        split = self._split
+        if split is not None and split[0] == "bytes" and self.file_bytes >= split[1]:
+            self.rotate()  # chunks reach the file at flushes
 
     def finish(self) -> None:
+        self._emit_records()
         self._emit_steps()
         self._w.finish()
         self._stream.flush()
@@ -340,6 +741,41 @@ class _Sink:
         self.flushes += 1
         self.records_flushed = self.records
         self.file_bytes = self._stream.tell()
+
+
+class _Columns:
+    """The pending messages of one stream (a version-2 message batch): rows of (seq,
+    tag key, t_ns, wall_ns, size: bytes in ``data``, -1 not logged, -2 in ``values``),
+    the scalar values and the other values' codec bytes."""
+
+    __slots__ = ("data", "nbytes", "rows", "values")
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, int, int, int, int]] = []
+        self.values: list[Any] = []  # scalars written as themselves (size _IN_VALUES)
+        self.data: list[bytes] = []
+        self.nbytes = 0
+
+
+def _ints(p: Any, col: Sequence[Any], code: str) -> bytes:
+    """A column of integers as msgpack bytes of little-endian 64-bit values (``code``
+    ``"Q"`` unsigned, ``"q"`` signed), or as a msgpack array of the values when one does
+    not fit (None, a list, a larger int)."""
+    try:
+        data = struct.pack(f"<{len(col)}{code}", *col)
+    except (struct.error, TypeError):
+        return bytes(p.pack(col))
+    return bytes(p.pack(data))
+
+
+def _keys(p: Any, col: Sequence[int]) -> bytes:
+    """A column of tag keys: bytes of uint64 keys, or (a tag time past 2**44 ns, about
+    4.9 hours, makes keys wider than 64 bits) a msgpack array of ``[t_ns, m]`` pairs."""
+    try:
+        data = struct.pack(f"<{len(col)}Q", *col)
+    except struct.error:
+        return bytes(p.pack([[k >> MICRO_BITS, k & MICRO_MAX] for k in col]))
+    return bytes(p.pack(data))
 
 
 def _values_size(values: tuple[bytes | None, ...]) -> int:
@@ -355,9 +791,17 @@ def _size(item: Any) -> int:
     kind = item[0]
     if kind == _MSG:
         return len(item[6]) if item[6] is not None else 0
-    if kind == _RAW and item[3]:
-        return _values_size(item[3])
+    if kind == _REC:
+        return item[4]
     return 0
+
+
+def _count(item: tuple[Any, ...]) -> int:
+    """Records in a queue item: a step record brings the messages it output."""
+    if item[0] != _REC:
+        return 1
+    values = item[3]
+    return 1 + (0 if not values else 1 if values is SCALAR else len(values))
 
 
 def _packable(row: Sequence[Any]) -> bool:
@@ -393,6 +837,7 @@ class _Core:
         self.q: collections.deque[Any] = collections.deque()
         self.wake = threading.Event()
         self.error: BaseException | None = None
+        self.error_taken = False  # take_error(): the owner handles it (no LogError again)
         self.io_broken = False
         self.closed = False
         self.dropped = 0
@@ -411,7 +856,7 @@ class _Core:
     # -- caller side ---------------------------------------------------------------
 
     def check(self) -> None:
-        if self.error is not None:
+        if self.error is not None and not self.error_taken:
             raise LogError(f"writing the log failed: {self.error}") from self.error
         if self.closed:
             raise ValueError("the LogWriter is closed")
@@ -493,18 +938,25 @@ class _Core:
         with self.cond:
             if self.error is None:
                 self.error = e
+            if io and not self.io_broken:
+                # Records handed to the MCAP writer since the last flush may sit in a
+                # chunk that never reaches the file: count them lost (at most).
+                self.dropped += self.sink.records - self.sink.records_flushed
             self.io_broken = self.io_broken or io
             self.cond.notify_all()
 
     def process(self, item: tuple[Any, ...]) -> None:
         if self.error is not None:
-            self.dropped += 1
+            self.dropped += _count(item)
             return
         try:
             self.sink.put(item)
         except _RecordError as e:
             self.dropped += e.dropped
             self.fail(e, io=False)
+        except _BatchLost as e:
+            self.dropped += e.dropped
+            self.fail(e.error, io=True)
         except Exception as e:
             self.dropped += 1
             self.fail(e, io=True)
@@ -518,6 +970,9 @@ class _Core:
         except _RecordError as e:  # a pending step batch could not be serialized
             self.dropped += e.dropped
             self.fail(e, io=False)
+        except _BatchLost as e:
+            self.dropped += e.dropped
+            self.fail(e.error, io=True)
         except Exception as e:
             self.fail(e, io=True)
 
@@ -555,21 +1010,38 @@ class _Core:
         if depth > self.max_depth:
             self.max_depth = depth
         n = 0
+        popleft = q.popleft
+        record = self.sink._record
         while True:
             try:
-                item = q.popleft()
+                item = popleft()
             except IndexError:
                 return False
-            if item is _STOP:
+            n += 1
+            if type(item) is tuple and item[0] == _REC and self.error is None:
+                try:  # the common case, without process()'s indirection
+                    record(item[1], item[2], item[3])
+                except _RecordError as e:
+                    self.dropped += e.dropped
+                    self.fail(e, io=False)
+                except _BatchLost as e:
+                    self.dropped += e.dropped
+                    self.fail(e.error, io=True)
+                except Exception as e:
+                    self.dropped += 1
+                    self.fail(e, io=True)
+                if item[4] >= _BIG:
+                    self._release(item)
+            elif item is _STOP:
                 return True
-            if type(item) is _FlushRequest:
+            elif type(item) is _FlushRequest:
                 self.do_flush()
                 item.done.set()
                 continue
-            self.process(item)
-            self._release(item)
-            n += 1
-            if n % 512 == 0 and _io_now() >= self.deadline:
+            else:
+                self.process(item)
+                self._release(item)
+            if not n & 511 and _io_now() >= self.deadline:
                 self.do_flush()  # a long backlog still gets flushed on time
 
     def close(self) -> None:
@@ -594,16 +1066,21 @@ class _Core:
                         self.dropped += e.dropped
                         self.fail(e, io=False)
                         continue
+                    except _BatchLost as e:
+                        self.dropped += e.dropped
+                        self.fail(e.error, io=True)
                     except Exception as e:
                         self.fail(e, io=True)
                     break
+            if self.io_broken:  # what was still waiting for a batch is lost too
+                self.dropped += self.sink.pending()
         finally:
             if self.owned_file is not None:
                 try:
-                    self.owned_file.close()
+                    self.sink._stream.close()  # the last part's file (the first unless split)
                 except OSError as e:
                     self.fail(e, io=True)
-        if self.error is not None:
+        if self.error is not None and not self.error_taken:
             raise LogError(f"writing the log failed: {self.error}") from self.error
 
 
@@ -623,13 +1100,20 @@ class LogWriter:
     - ``chunk_size``: bytes per MCAP chunk before it is closed early (default 1 MiB).
     - ``step_batch``: step records per MCAP message on ``/retriever/steps`` (default 64:
       mcap-python costs ~5 µs per message, which a 1 kHz controller would feel; ``1``
-      writes one ``StepRecord.to_dict()`` per message).
+      writes one ``StepRecord.to_dict()`` per message). :meth:`record` batches four
+      times as many rows (256 by default; 1 with ``step_batch=1``).
     - ``max_pending_bytes``: backpressure bound for bulk message values waiting for the
       writer thread (default 256 MiB; ``None``: unbounded).
     - ``fsync``: also ``os.fsync`` a regular file at each flush (power-loss safety).
+    - ``split``: ``"1GB"`` (file size) or ``"1h"`` (log time) per part: the log goes
+      into parts ``run.mcap``, ``run.0001.mcap``, ... each a complete MCAP file with the
+      header (``part``, ``split``, ``run_id`` entries); ``retriever.log.open`` of the
+      first part or of their directory reads them as one. Needs a path.
 
     See the module docstring for guarantees and ownership of logged objects.
     """
+
+    SCALAR = SCALAR  # see record()
 
     def __init__(
         self,
@@ -644,6 +1128,7 @@ class LogWriter:
         step_batch: int = 64,
         max_pending_bytes: int | None = 256 << 20,
         fsync: bool = True,
+        split: str | None = None,
     ) -> None:
         if not (
             isinstance(flush_interval, int | float)
@@ -668,7 +1153,14 @@ class LogWriter:
                 f"LogWriter: max_pending_bytes must be an int >= 1 or None, "
                 f"got {max_pending_bytes!r}"
             )
+        split_at = None if split is None else parse_split(split)
+        if split_at is not None and not isinstance(file, str | os.PathLike):
+            raise ConfigError("LogWriter: split= needs a path (parts are files next to it)")
         header = _header_metadata(ir_json, metadata)
+        if split is not None:
+            header[fmt.KEY_SPLIT] = split
+            header[fmt.KEY_PART] = "0"
+            header[fmt.KEY_RUN_ID] = f"{os.getpid():x}-{monotonic_ns():x}-{id(self):x}"
         mcap = require_mcap()
         compression = _resolve_compression(compression)
 
@@ -688,6 +1180,8 @@ class LogWriter:
                 compression=compression,
                 fsync=fsync,
                 step_batch=step_batch,
+                split=split_at,
+                path=self.path,
             )
             sink.start(header)
         except BaseException:
@@ -695,6 +1189,7 @@ class LogWriter:
                 owned.close()
             raise
         self.compression = compression
+        self._bound = False
         self._core = _Core(
             sink,
             owned,
@@ -747,25 +1242,49 @@ class LogWriter:
             len(value) if value is not None else 0,
         )
 
-    def step_raw(
-        self,
-        convert: Callable[[Any, Any], tuple[Sequence[RawMessage], Sequence[Any]]],
-        raw: Any,
-        values: tuple[bytes | None, ...] | None = None,
-    ) -> None:
-        """Log one step record, and the messages it output, from the caller's own layout.
+    def bind(self, streams: Sequence[Any], flows: Sequence[tuple[Any, ...]]) -> None:
+        """Declare the run's layout for :meth:`record` (once, before the first record).
 
-        ``convert(raw, values)`` runs on the writer thread and returns ``(messages,
-        row)``: the messages to log first, as ``(stream, seq, tag key, t_ns, wall_ns,
-        value)`` tuples (``value``: codec bytes, or None for the ID only), and the record
-        as a row in ``StepRecord.FIELDS`` order with the tag as ``[t_ns, m]``. ``values``
-        are the messages' codec bytes, encoded by the caller in its thread (they count
-        against ``max_pending_bytes``). ``raw`` must not change after the call. The sim
-        backend logs this way: no ``StepRecord`` or ``Message`` per step, and each value
-        encoded once for its hash and the log. A failing ``convert`` is reported like an
-        unserializable step record.
+        ``streams``: the run's message streams (objects with ``name`` and the columns
+        ``keys``, ``ts``, ``values``, indexed by sequence number). ``flows``: per flow
+        index, ``(name, port names, the stream each port reads, the "out" stream or
+        None, whether values are logged in full)``; streams as objects of ``streams``.
+        Every step batch carries this layout, so each batch reads on its own.
         """
-        self._core.submit((_RAW, convert, raw, values), _values_size(values) if values else 0)
+        self._core.check()
+        with self._core.lock:
+            self._core.sink.bind(streams, flows)
+        self._bound = True
+
+    def record(
+        self, rec: tuple[Any, ...], wall_start: int, values: tuple[bytes | None, ...] | None
+    ) -> None:
+        """Log one step record in the runtime's own layout (``RawStep`` field order), and
+        the messages it output (format version 2: compact rows, messages batched per
+        stream). ``values``: the outputs' codec bytes in ``outs`` order, encoded by the
+        caller (None for an ID-only array), or :data:`SCALAR` (``LogWriter.SCALAR``)
+        for a step whose one output is an int, float, str, bool or None, which the
+        writer takes from the stream; ``values=None`` logs the record only (the
+        caller logged its messages with :meth:`message`). The record and the streams
+        it points into must not change after the call (they are append-only). Needs
+        :meth:`bind` first."""
+        if not self._bound:
+            raise ValueError("LogWriter.record: call bind() with the run's layout first")
+        if not values or values is SCALAR:
+            size = 0
+        elif len(values) == 1:
+            size = 0 if values[0] is None else len(values[0])
+        else:
+            size = _values_size(values)
+        core = self._core
+        if size < _BIG and core.thread is not None:  # submit()'s common case, inlined
+            # Without the lock: close() marks the writer closed before it queues its stop
+            # marker, so a record that still finds it open is written before the stop.
+            core.q.append((_REC, rec, wall_start, values, 0))
+            if core.error is not None or core.closed:
+                core.check()
+            return
+        core.submit((_REC, rec, wall_start, values, size), size)
 
     def step(self, rec: StepRecord) -> None:
         """Log one step record on ``/retriever/steps`` (log time = its tag time)."""
@@ -804,6 +1323,23 @@ class LogWriter:
     def flush(self) -> None:
         """Write everything logged so far and flush it to the OS; returns when done."""
         self._core.flush()
+
+    @property
+    def parts(self) -> list[str]:
+        """The files written so far: the path, then (``split=``) the further parts."""
+        return list(self._core.sink.parts)
+
+    def take_error(self) -> BaseException | None:
+        """The write error that stopped this writer (None if none), handed to the caller
+        to handle: from here on, calls and :meth:`close` no longer raise it, and what is
+        logged after it is counted as ``dropped`` (the runtime turns it into a ``log``
+        safety fault)."""
+        core = self._core
+        with core.cond:
+            if core.error is None:
+                return None
+            core.error_taken = True
+            return core.error
 
     def statistics(self) -> dict[str, Any]:
         """Counters: ``records`` (written to the file buffer), ``records_flushed`` (on
@@ -860,7 +1396,14 @@ def _header_metadata(ir_json: str, metadata: dict[str, str] | None) -> dict[str,
         md[f"{lib}_version"] = _dist_version(lib)
     for sdk in _SDKS:
         md[f"sdk:{sdk}"] = _dist_version(sdk)
-    reserved = {*md, fmt.KEY_HEADER_CRC, fmt.KEY_METADATA_CRC}
+    reserved = {
+        *md,
+        fmt.KEY_HEADER_CRC,
+        fmt.KEY_METADATA_CRC,
+        fmt.KEY_SPLIT,
+        fmt.KEY_PART,
+        fmt.KEY_RUN_ID,
+    }
     for key, value in (metadata or {}).items():
         if not isinstance(key, str) or not isinstance(value, str):
             raise TypeError(
