@@ -136,7 +136,12 @@ def test_a_damaged_middle_chunk_is_named_and_everything_else_is_kept(
     lost_ids = {m.id for m in clean.messages(values=False)} - {
         m.id for m in salvaged.messages(values=False)
     }
-    assert sum(d.lost.values()) == len(lost_ids) + (clean.step_count() - salvaged.step_count() > 0)
+    # d.lost counts MCAP messages per topic (a version-2 batch is one): the topics are
+    # exactly those of the lost messages, and the step topic when steps were lost
+    lost_topics = {i.rsplit("#", 1)[0] for i in lost_ids}
+    if clean.step_count() > salvaged.step_count():
+        lost_topics.add("/retriever/steps")
+    assert set(d.lost) == lost_topics and all(n >= 1 for n in d.lost.values())
     for m in salvaged.messages():
         assert m.id not in lost_ids
         ref = clean.message(m.id)
@@ -145,9 +150,12 @@ def test_a_damaged_middle_chunk_is_named_and_everything_else_is_kept(
     assert all(
         kept[(s.flow, s.tick)] == s.trace_key() for s in clean.steps() if (s.flow, s.tick) in kept
     )
-    # The lost messages' tags lie in the damaged chunk's time range.
+    # The lost messages' tags start in the damaged chunk's time range (a version-2
+    # batch has its first message's tag as its MCAP log time, so the last lost batch
+    # may run past the chunk's end, up to the next batch of its stream).
     lo, hi = d.log_time
-    assert lost_ids and all(lo <= clean.message(i).tag[0] <= hi for i in lost_ids)
+    assert lost_ids and all(lo <= clean.message(i).tag[0] for i in lost_ids)
+    assert min(clean.message(i).tag[0] for i in lost_ids) <= hi
 
     fixed = tmp_path / "fixed.mcap"
     code, text = cli("log", "recover", str(bad), "-o", str(fixed))
@@ -229,8 +237,9 @@ def test_a_damaged_first_chunk_loses_only_its_own_records(
     lost = {e[1:4] for e in r._msgs} - {e[1:4] for e in s._msgs}
     (d,) = s.damaged
     assert d.log_time is not None and lost
-    assert all(d.log_time[0] <= t <= d.log_time[1] for *_, t in lost)
-    assert len(lost) == sum(n for topic, n in d.lost.items() if not topic.startswith("/"))
+    assert all(d.log_time[0] <= t for *_, t in lost)
+    # d.lost counts MCAP messages (a version-2 batch is one) on exactly the lost streams
+    assert {stream for stream, *_ in lost} == {t for t in d.lost if not t.startswith("/")}
     # The same damage in a crashed log (cut in its last chunk): no summary to fall back on.
     cut = tmp_path / "first-crashed.mcap"
     last = r._chunks[-1]
