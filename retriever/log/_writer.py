@@ -1167,7 +1167,12 @@ class LogWriter:
         owned: IO[bytes] | None = None
         if isinstance(file, str | os.PathLike):
             self.path: str | None = os.fspath(file)
-            owned = open(self.path, "wb")  # noqa: SIM115 - closed by close()
+            parent = os.path.dirname(os.path.abspath(self.path))
+            try:  # a field log's directory (runs/2026-12-18/) is made for it
+                os.makedirs(parent, exist_ok=True)
+                owned = open(self.path, "wb")  # noqa: SIM115 - closed by close()
+            except OSError as e:
+                raise LogError(f"{self.path}: cannot write the log: {e.strerror or e}") from e
             stream: IO[bytes] = owned
         else:
             self.path = None

@@ -274,3 +274,21 @@ def test_a_full_disk_counts_what_it_lost(small_disk):
     held = r.step_count() + len(list(r.messages(values=False)))
     assert r.truncated and held > 0
     assert held + stats["dropped"] >= 2 * n  # n records, each with its message
+
+
+def test_a_log_path_in_a_new_directory_is_made_and_an_unwritable_one_named(tmp_path) -> None:
+    from retriever import LogError, Pipeline, Rate, Source
+
+    class Tick(Source):
+        def step(self, inp):
+            return self.tick
+
+    with Pipeline("p") as pipe:
+        Tick() @ Rate(10)
+    log = tmp_path / "runs" / "2026-12-18" / "day.mcap"
+    pipe.run(until=0.5, log=str(log))
+    assert rlog.open(log).step_count() == 5
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(LogError, match=r"file/x\.mcap: cannot write the log: "):
+        pipe.run(until=0.5, log=str(blocker / "x.mcap"))
