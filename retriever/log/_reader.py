@@ -1528,20 +1528,8 @@ def _key_col(col: Any) -> list[int]:
     return _int_col(col, "Q")
 
 
-_V2_COLUMNS = (
-    "flow",
-    "tick",
-    "key",
-    "skipped",
-    "sels",
-    "outs",
-    "events",
-    "detail",
-    "wall_end",
-    "late",
-    "wall_start",
-    "hashes",
-)
+#: Columns of a version-2 step batch: the record's fields, then the log's own two.
+_V2_COLUMNS = (*fmt.RECORD_FIELDS, "wall_start", "hashes")
 
 
 def _v2_columns(d: Any) -> tuple[list[Any], int, dict[str, list[Any]]]:

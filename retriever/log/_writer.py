@@ -951,13 +951,18 @@ class _Core:
             return
         try:
             self.sink.put(item)
-        except _RecordError as e:
+        except Exception as e:
+            self.lost(e)
+
+    def lost(self, e: Exception) -> None:
+        """A record (or a batch) the sink could not write: count it, keep the error."""
+        if isinstance(e, _RecordError):
             self.dropped += e.dropped
             self.fail(e, io=False)
-        except _BatchLost as e:
+        elif isinstance(e, _BatchLost):
             self.dropped += e.dropped
             self.fail(e.error, io=True)
-        except Exception as e:
+        else:
             self.dropped += 1
             self.fail(e, io=True)
 
@@ -1021,15 +1026,8 @@ class _Core:
             if type(item) is tuple and item[0] == _REC and self.error is None:
                 try:  # the common case, without process()'s indirection
                     record(item[1], item[2], item[3])
-                except _RecordError as e:
-                    self.dropped += e.dropped
-                    self.fail(e, io=False)
-                except _BatchLost as e:
-                    self.dropped += e.dropped
-                    self.fail(e.error, io=True)
                 except Exception as e:
-                    self.dropped += 1
-                    self.fail(e, io=True)
+                    self.lost(e)
                 if item[4] >= _BIG:
                     self._release(item)
             elif item is _STOP:
