@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 from typing import Any
 
@@ -165,16 +166,24 @@ def modes_run(out: str) -> dict[str, Any]:
     arr = flows.build(marker, staleness=None).run(
         backend="dora", until=1.0, semantics="arrival", log=os.path.join(out, "arrival.mcap")
     )
+    kept = False
     try:
         flows.build(marker, raise_at=0.5).run(backend="dora", until=1.0)
         raised = None
     except DoraNodeError as e:
         raised = str(e)
+        # a run without a log keeps its temporary run directory for the message's
+        # pointers into it; the test removes it
+        rundir = os.path.dirname(raised.rsplit("dora output: ", 1)[-1].rstrip(")"))
+        kept = os.path.isdir(rundir) and os.path.basename(rundir).startswith("retriever-dora-")
+        if kept:
+            shutil.rmtree(rundir)
     faulted = flows.build(marker, raise_at=0.5).run(backend="dora", until=1.0, on_error="fault")
     return {
         "arrival_semantics": arr.semantics,
         "arrival_steps": {n: c["steps"] for n, c in arr.counts.items()},
         "raised": raised,
+        "kept_run_dir": kept,
         "fault_faults": [f.to_dict() for f in faulted.faults],
         "fault_arm_skips": [r.skipped for r in faulted.steps("arm") if r.tag[0] > 510_000_000],
     }

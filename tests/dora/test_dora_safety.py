@@ -111,6 +111,7 @@ def test_arrival_semantics_a_raising_step_and_on_error_fault(tmp_path) -> None:
         "dora node counter: ValueError: sensor broke at t=0.5 (in step of flow 'counter' "
         "at tag (500000000, 0) (tick 25))"
     )
+    assert r["kept_run_dir"]  # the run directory the message points into was kept
     # on_error="fault": a flow_error fault there stops the arm here.
     first = r["fault_faults"][0]
     assert (first["kind"], first["source"], first["tag"]) == ("flow_error", "counter", [5e8, 0])
