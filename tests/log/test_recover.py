@@ -105,14 +105,30 @@ def clean_log(prog: Any, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+def flip_in_chunk(src: Path, dst: Path, c: Any, bit: int) -> None:
+    """Write ``src`` to ``dst`` with one bit flipped inside chunk ``c``'s compressed
+    records, at the first byte from its middle on where the flip damages the chunk (a
+    few bytes of a compressed stream, e.g. unused padding bits, decode the same either
+    way; there only the data section's CRC sees the change)."""
+    clean = src.read_bytes()
+    for at in range(c.offset + c.length // 2, c.offset + c.length):
+        data = bytearray(clean)
+        data[at] ^= bit
+        dst.write_bytes(bytes(data))
+        try:
+            rlog.open(dst)
+        except LogError as e:
+            if "the damaged chunk is bytes" in str(e):
+                return
+    raise AssertionError(f"no single-bit flip damages the chunk at {c.record_offset}")
+
+
 def damage_middle_chunk(src: Path, dst: Path) -> tuple[int, int, Any]:
     """Flip one bit inside the middle chunk's records; its (start, end, chunk)."""
     r = rlog.open(src)
     chunks = r._chunks
     c = chunks[len(chunks) // 2]
-    data = bytearray(src.read_bytes())
-    data[c.offset + c.length // 2] ^= 0x04
-    dst.write_bytes(bytes(data))
+    flip_in_chunk(src, dst, c, 0x04)
     return c.record_offset, c.offset + c.length, c
 
 
@@ -225,10 +241,9 @@ def test_a_damaged_first_chunk_loses_only_its_own_records(
     there, and says how many."""
     r = rlog.open(clean_log)
     first, second = r._chunks[0], r._chunks[1]
-    data = bytearray(clean_log.read_bytes())
-    data[first.offset + first.length // 2] ^= 0x01
     bad = tmp_path / "first.mcap"
-    bad.write_bytes(bytes(data))
+    flip_in_chunk(clean_log, bad, first, 0x01)
+    data = bytearray(bad.read_bytes())
     s = rlog.open(bad, salvage=True)
     assert [(d.start, d.end) for d in s.damaged] == [
         (first.record_offset, first.offset + first.length)
