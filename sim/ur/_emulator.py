@@ -64,6 +64,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from retriever.drivers.ur import SAFETY_MODES  # the dashboard's names, as the driver reads them
 
 from retriever import OS_CLOCK
 
@@ -87,18 +88,6 @@ ROBOT_MODES = {
     5: "IDLE",
     6: "BACKDRIVE",
     7: "RUNNING",
-}
-#: Safety mode numbers (RTDE ``safety_mode``) and their dashboard names.
-SAFETY_MODES = {
-    1: "NORMAL",
-    2: "REDUCED",
-    3: "PROTECTIVE_STOP",
-    4: "RECOVERY",
-    5: "SAFEGUARD_STOP",
-    6: "SYSTEM_EMERGENCY_STOP",
-    7: "ROBOT_EMERGENCY_STOP",
-    8: "VIOLATION",
-    9: "FAULT",
 }
 POWER_OFF, IDLE, RUNNING = 3, 5, 7
 NORMAL, PROTECTIVE_STOP, ROBOT_EMERGENCY_STOP = 1, 3, 7
