@@ -38,13 +38,14 @@ import builtins
 import difflib
 import glob
 import hashlib
+import heapq
 import importlib
 import io
 import os
 import struct
 import zlib
 from collections import OrderedDict
-from collections.abc import Callable, Collection, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from functools import cached_property
 from typing import IO, Any, NamedTuple, cast
 
@@ -298,6 +299,270 @@ def _tag_key(tag: Any) -> int:
     return tag_key(t, m)
 
 
+_LOOSE_PAGE = 4096  # messages outside chunks per page, at most...
+_LOOSE_BYTES = 4 << 20  # ...and bytes (then the page ends after the message)
+
+
+class _PageInfo:
+    """What :func:`open` keeps of one page: where it is and, per flow and stream, how
+    many records it holds and their tag-key (and seq) range. The index of a log is a
+    list of these: proportional to its chunks, not to its records."""
+
+    __slots__ = ("flows", "kinds", "loose", "n_msgs", "n_steps", "seg", "skip", "streams")
+
+    def __init__(
+        self,
+        seg: int,
+        loose: tuple[int, int] | None,
+        kinds: dict[int, tuple[str | None, str]],
+        col: _Collector,
+    ) -> None:
+        self.seg = seg  # the chunk number; -1: messages outside chunks...
+        self.loose = loose  # ...those of LogReader._loose[i:j]
+        self.kinds = kinds  # channel id -> (kind, topic) of this page's file
+        self.skip = frozenset(col.undeclared)
+        #: flow -> (records, min tag key, max tag key)
+        self.flows: dict[str, tuple[int, int, int]] = {
+            f: (s[0], s[1], s[2]) for f, s in col.flow_sum.items()
+        }
+        #: stream -> (messages, min tag key, min seq, max seq)
+        self.streams: dict[str, tuple[int, int, int, int]] = {
+            t: (s[0], s[1], s[2], s[3]) for t, s in col.stream_sum.items()
+        }
+        self.n_steps = sum(s[0] for s in col.flow_sum.values())
+        self.n_msgs = sum(s[0] for s in col.stream_sum.values())
+
+    def moved(self, seg: int, loose: tuple[int, int] | None) -> _PageInfo:
+        """This page at another place (the parts of a split log read as one)."""
+        new = _PageInfo.__new__(_PageInfo)
+        for name in _PageInfo.__slots__:
+            setattr(new, name, getattr(self, name))
+        new.seg, new.loose = seg, loose
+        return new
+
+
+class _Collector:
+    """The records of one page (a chunk, or a run of messages outside chunks), parsed
+    and checked. :func:`open` keeps only a summary of each (``entries=False``: counts and
+    key ranges per flow and stream); a reader re-parses a page when it reads it
+    (``entries=True``: index entries, the payloads located in the page's ``data``)."""
+
+    def __init__(
+        self,
+        kinds: dict[int, tuple[str | None, str]],
+        salvage: bool,
+        entries: bool,
+        skip: Collection[int] = (),
+        data: Buffer | None = None,
+        base: int = 0,
+    ) -> None:
+        self.kinds = kinds
+        self.salvage = salvage
+        self.entries = entries
+        self.skip = skip  # channels a salvaging open skipped here (declared nowhere then)
+        # entries: the chunk's uncompressed records, or the file's bytes from ``base``
+        # (messages outside chunks, located by file offset)
+        self.data = data
+        self.base = base
+        self.messages: list[_Msg] = []
+        self.steps: list[_Step] = []
+        self.inline: list[bytes] = []
+        self.exact: set[tuple[int, int]] = set()  # v1 batches in the writer's layout
+        self.decoded: dict[tuple[int, int], Any] = {}  # step batches decoded while parsing
+        # step batches as rows: (seg, a) -> (the flows built or None: all, the batch)
+        self.rows: dict[
+            tuple[int, int], tuple[frozenset[str] | None, tuple[list[Any], list[Any], bool]]
+        ] = {}
+        self.by_id: dict[tuple[str, int], _Msg] | None = None
+        self.faults: list[tuple[int, Fault]] = []
+        self.drops: list[tuple[int, Drop]] = []
+        self.stats: list[tuple[int, bytes]] = []
+        self.undeclared: dict[int, int] = {}
+        self.n = 0  # MCAP messages
+        # summary: flow -> [records, min tag key, max tag key];
+        # stream -> [messages, min tag key, min seq, max seq]
+        self.flow_sum: dict[str, list[int]] = {}
+        self.stream_sum: dict[str, list[int]] = {}
+
+    def nbytes(self) -> int:
+        """A rough size of a loaded page (its data, kept bytes and entries)."""
+        data = 0 if self.data is None else len(self.data)
+        kept = sum(map(len, self.inline))
+        return data + kept + 200 * (len(self.messages) + len(self.steps)) + 1024
+
+    def _keep(self, payload: Buffer) -> tuple[int, int, int]:
+        if not self.entries:
+            return -2, 0, 0
+        self.inline.append(bytes(payload))
+        return -2, len(self.inline) - 1, 0
+
+    def _step(self, key: int, flow: str, loc: tuple[int, int, int], row: int) -> None:
+        if self.entries:
+            self.steps.append((key, flow, *loc, row))
+            return
+        s = self.flow_sum.get(flow)
+        if s is None:
+            self.flow_sum[flow] = [1, key, key]
+            return
+        s[0] += 1
+        if key < s[1]:
+            s[1] = key
+        if key > s[2]:
+            s[2] = key
+
+    def _msg_sum(self, topic: str, n: int, lo_key: int, lo_seq: int, hi_seq: int) -> None:
+        s = self.stream_sum.get(topic)
+        if s is None:
+            self.stream_sum[topic] = [n, lo_key, lo_seq, hi_seq]
+            return
+        s[0] += n
+        s[1] = min(s[1], lo_key)
+        s[2] = min(s[2], lo_seq)
+        s[3] = max(s[3], hi_seq)
+
+    def message(
+        self, ch: int, log_time: int, pub: int, payload: Buffer, seg: int, a: int, b: int
+    ) -> None:
+        """One MCAP message whose payload is bytes ``[a, b)`` of page ``seg`` (a chunk
+        number; -1: file offsets). ValueError (and others) if it is malformed."""
+        self.n += 1
+        entry = None if ch in self.skip else self.kinds.get(ch)
+        if entry is None:
+            if self.salvage:  # declared in a damaged chunk: this message is lost too
+                self.undeclared[ch] = self.undeclared.get(ch, 0) + 1
+                return
+            raise ValueError(f"message on undeclared channel {ch}")
+        kind, topic = entry
+        if kind is None:
+            return
+        if kind == "message":
+            d, value = _envelope(payload)
+            seq, t_ns, tag = d["seq"], d["t"], d["tag"]
+            key = _tag_key(tag)
+            if not (_is_int(seq) and _is_int(t_ns)) or d["id"] != f"{topic}#{seq}":
+                raise ValueError(f"message envelope does not match channel {topic!r}")
+            if tag[0] != log_time:
+                raise ValueError("message log time is not its tag time")
+            if not self.entries:
+                self._msg_sum(topic, 1, key, seq, seq)
+                return
+            raw = False
+            if value is not None:
+                raw = True  # the encoded value alone: no envelope to parse
+                if value.obj is memoryview(payload).obj and b - len(value) >= a:
+                    loc = (seg, b - len(value), b)  # the writer's layout: value last
+                else:
+                    loc = self._keep(value)
+            else:
+                loc = (seg, a, b)
+            self.messages.append((key, topic, seq, t_ns, pub, value is not None, *loc, raw))
+            return
+        if kind == "messages":
+            self._message_batch(topic, log_time, payload, seg, a)
+            return
+        if kind in ("fault", "drop", "stats") and self.entries:
+            return  # kept by open()
+        d = _decode(payload)
+        if kind == "step":
+            flow = d["flow"]
+            if type(flow) is not str:
+                raise ValueError("step record without a flow name")
+            self._step(_tag_key(d["tag"]), flow, (seg, a, b), -1)
+        elif kind == "steps":
+            fields, rows = d["fields"], d["rows"]
+            fi, ti = fields.index("flow"), fields.index("tag")
+            loc = (seg, a, b)
+            for i, row in enumerate(rows):
+                if type(row[fi]) is not str:
+                    raise ValueError("step record without a flow name")
+                self._step(_tag_key(row[ti]), row[fi], loc, i)
+            if self.entries:
+                self.decoded[loc[:2]] = d
+                if fields == _STEP_FIELDS and all(map(is_exact_row, rows)):
+                    self.exact.add(loc[:2])
+        elif kind == "steprows":
+            flows, _, cols = _v2_columns(d)
+            loc = (seg, a, b)
+            if self.entries:
+                self.decoded[loc[:2]] = d
+            for i, (fi, key) in enumerate(zip(cols["flow"], cols["key"], strict=True)):
+                if not (_is_int(fi) and 0 <= fi < len(flows)):
+                    raise ValueError(f"step row {i}: bad flow index {fi!r}")
+                self._step(key, flows[fi][0], loc, i)
+        elif kind == "fault":
+            self.faults.append((_tag_key(d["tag"]), Fault.from_dict(d)))
+        elif kind == "drop":
+            self.drops.append((_tag_key(d["tag"]), Drop.from_dict(d)))
+        elif kind == "stats":
+            if not isinstance(d, dict):
+                raise ValueError("stats record is not a dict")
+            self.stats.append((log_time, bytes(payload)))
+
+    def _message_batch(self, topic: str, log_time: int, payload: Buffer, seg: int, at: int) -> None:
+        """A version-2 message batch: one entry per message, each value's bytes located
+        in the chunk (or, outside chunks, kept)."""
+        cols, data_at, data_len = _columns(payload)
+        seqs = _int_col(cols["seq"], "Q")
+        keys = _key_col(cols["key"])
+        ts, walls = _int_col(cols["t"], "Q"), _int_col(cols["wall"], "Q")
+        sizes = _int_col(cols["size"], "q")
+        scalars = cols["values"]
+        if type(scalars) is not list:
+            raise ValueError(f"message batch on {topic!r}: its values are not an array")
+        n = len(seqs)
+        if not n or any(len(c) != n for c in (keys, ts, walls, sizes)):
+            raise ValueError(f"message batch on {topic!r} has columns of different lengths")
+        if not all(map(_is_int, (*seqs, *keys, *ts, *walls, *sizes))):
+            raise ValueError(f"message batch on {topic!r} holds a non-integer column value")
+        if keys[0] >> MICRO_BITS != log_time:
+            raise ValueError("message batch log time is not its first tag time")
+        if min(keys) < 0:
+            raise ValueError(f"bad tag key {min(keys)!r}")
+        k = sum(1 for size in sizes if size == _IN_VALUES)
+        if k != len(scalars):
+            raise ValueError(f"message batch on {topic!r}: {k} values in its values array")
+        if sum(size for size in sizes if size >= 0) != data_len:
+            raise ValueError(f"message batch on {topic!r}: sizes do not add up to its data")
+        if not self.entries:
+            for v in scalars:
+                if type(v) not in (int, float, str, bool, type(None)):
+                    raise ValueError(f"a message batch's values array holds {type(v).__name__}")
+            self._msg_sum(topic, n, min(keys), min(seqs), max(seqs))
+            return
+        off = data_at
+        k = 0
+        e: _Msg
+        append = self.messages.append
+        for j in range(n):
+            size = sizes[j]
+            if size == _IN_VALUES:  # a scalar as itself: its codec bytes are plain msgpack
+                s2, a2, b2 = self._keep(_pack_plain(scalars[k]))
+                k += 1
+                e = (keys[j], topic, seqs[j], ts[j], walls[j], True, s2, a2, b2, True)
+            elif size < 0:
+                e = (keys[j], topic, seqs[j], ts[j], walls[j], False, -1, 0, 0, True)
+            else:
+                e = (
+                    keys[j],
+                    topic,
+                    seqs[j],
+                    ts[j],
+                    walls[j],
+                    True,
+                    seg,
+                    at + off,
+                    at + off + size,
+                    True,
+                )
+                off += size
+            append(e)
+
+    def finish(self) -> None:
+        """Entries: sorted, as the reader hands them out."""
+        self.messages.sort()
+        self.steps.sort()
+
+
 class _Scan:
     """One pass over the file: validates every record and builds the index."""
 
@@ -325,16 +590,13 @@ class _Scan:
         self.channels: dict[int, Any] = {}
         self.kinds: dict[int, tuple[str | None, str]] = {}
         self.chunks: list[_Chunk] = []
-        self.cache: OrderedDict[int, Buffer] = OrderedDict()
-        self.cache_bytes = 0
         self.expect_index: dict[int, list[tuple[int, int]]] = {}
-        self.messages: list[_Msg] = []
-        self.steps: list[_Step] = []
-        self.exact_batches: set[tuple[int, int]] = set()  # batches in the writer's layout
+        self.pages: list[_PageInfo] = []
+        self.loose_page: _Collector | None = None  # messages outside chunks, being read
+        self.loose_from = 0  # index in self.loose where loose_page starts
         self.faults: list[tuple[int, int, Fault]] = []
         self.drops: list[tuple[int, int, Drop]] = []
         self.stats: list[tuple[int, int, bytes]] = []
-        self.inline: list[bytes] = []
         self.n_mcap_messages = 0
         self.statistics_count: tuple[int, int] | None = None
 
@@ -442,6 +704,7 @@ class _Scan:
                     why = str(self.corrupt(pos, f"cannot read record opcode 0x{opcode:02x}: {why}"))
                 raise LogError(f"{why}; {_RECOVER_HINT}") from e
             pos = body_at + length
+        self._end_loose()
         if phase in ("header", "metadata"):
             raise self.truncated_header(pos)
 
@@ -603,6 +866,8 @@ class _Scan:
             return "data"
         if opcode not in _DATA_OPS:
             raise self.corrupt(pos, f"unexpected record opcode 0x{opcode:02x} in the data section")
+        if opcode != _MESSAGE:
+            self._end_loose()
         if opcode != _MESSAGE_INDEX and self.expect_index:
             self.expect_index = {}  # message indexes are optional; wrong ones are not
         if opcode != _MESSAGE_INDEX:
@@ -624,8 +889,16 @@ class _Scan:
             ch, _seq, log_time, pub = _MSG_HEAD.unpack_from(body)
             self.n_mcap_messages += 1
             at = pos + 9
-            self._message(ch, log_time, pub, body[22:], -1, at + 22, at + len(body))
+            if self.loose_page is None:
+                self.loose_page = _Collector(self.kinds, self.salvage, False)
+                self.loose_from = len(self.loose)
+            self.loose_page.message(ch, log_time, pub, body[22:], -1, at + 22, at + len(body))
             self.loose.append((pos, 9 + len(body)))
+            if (
+                len(self.loose) - self.loose_from >= _LOOSE_PAGE
+                or pos + 9 + len(body) - self.loose[self.loose_from][0] >= _LOOSE_BYTES
+            ):
+                self._end_loose()
         else:  # attachments and other metadata: checked, not used
             self._parse(opcode, body, pos)
         return "data"
@@ -714,14 +987,7 @@ class _Scan:
 
     def _mark(self) -> tuple[Any, ...]:
         return (
-            len(self.messages),
-            len(self.steps),
-            len(self.faults),
-            len(self.drops),
-            len(self.stats),
-            len(self.inline),
             len(self.chunks),
-            set(self.exact_batches),
             self.n_mcap_messages,
             dict(self.schemas),
             dict(self.channels),
@@ -729,17 +995,34 @@ class _Scan:
         )
 
     def _rollback(self, saved: tuple[Any, ...]) -> None:
-        (nm, ns, nf, nd, nst, ni, nc, exact, count, schemas, channels, kinds) = saved
-        del self.messages[nm:], self.steps[ns:], self.faults[nf:], self.drops[nd:]
-        del self.stats[nst:], self.inline[ni:]
-        for seg in range(nc, len(self.chunks)):
-            data = self.cache.pop(seg, None)
-            if data is not None:
-                self.cache_bytes -= len(data)
+        (nc, count, schemas, channels, kinds) = saved
         del self.chunks[nc:]
-        self.exact_batches, self.n_mcap_messages = exact, count
-        self.schemas, self.channels, self.kinds = schemas, channels, kinds
+        self.n_mcap_messages = count
+        self.schemas, self.channels = schemas, channels
+        # the collectors hold this dict: change it in place
+        self.kinds.clear()
+        self.kinds.update(kinds)
         self.expect_index = {}
+
+    def _commit(self, col: _Collector, seg: int, loose: tuple[int, int] | None) -> None:
+        """A page read and checked: its summary joins the index, its faults, drops and
+        stats are kept."""
+        for key, f in col.faults:
+            self.faults.append((key, len(self.faults), f))
+        for key, d in col.drops:
+            self.drops.append((key, len(self.drops), d))
+        for t, payload in col.stats:
+            self.stats.append((t, len(self.stats), payload))
+        for ch, n in col.undeclared.items():
+            self.undeclared[ch] = self.undeclared.get(ch, 0) + n
+        if col.flow_sum or col.stream_sum:
+            self.pages.append(_PageInfo(seg, loose, self.kinds, col))
+
+    def _end_loose(self) -> None:
+        col = self.loose_page
+        if col is not None:
+            self.loose_page = None
+            self._commit(col, -1, (self.loose_from, len(self.loose)))
 
     def _chunk_records(self, body: bytes, pos: int) -> None:
         # The fixed chunk header is read here rather than with mcap's Chunk.read, which
@@ -761,7 +1044,7 @@ class _Scan:
             raise self.corrupt(pos, f"bad chunk: {type(e).__name__}: {e}") from e
         seg = len(self.chunks)
         self.chunks.append(chunk)
-        self._cache_put(seg, data)
+        col = _Collector(self.kinds, self.salvage, False)
         expect: dict[int, list[tuple[int, int]]] = {}
         lo, hi = None, 0
         data = memoryview(data)
@@ -783,7 +1066,7 @@ class _Scan:
                     lo = log_time if lo is None else min(lo, log_time)
                     hi = max(hi, log_time)
                     self.n_mcap_messages += 1
-                    self._message(ch, log_time, pub, data[q + 22 : end], seg, q + 22, end)
+                    col.message(ch, log_time, pub, data[q + 22 : end], seg, q + 22, end)
                 elif opcode == _SCHEMA:
                     self._schema(self._parse(_SCHEMA, data[q:end], pos), pos)
                 elif opcode == _CHANNEL:
@@ -800,129 +1083,7 @@ class _Scan:
         if (lo or 0, hi) != (t_start, t_end):
             raise self.corrupt(pos, "chunk time range does not match its messages")
         self.expect_index = expect
-
-    def _message(
-        self, ch: int, log_time: int, pub: int, payload: Buffer, seg: int, a: int, b: int
-    ) -> None:
-        entry = self.kinds.get(ch)
-        if entry is None:
-            if self.salvage:  # declared in a damaged chunk: this message is lost too
-                self.undeclared[ch] = self.undeclared.get(ch, 0) + 1
-                return
-            raise ValueError(f"message on undeclared channel {ch}")
-        kind, topic = entry
-        if kind is None:
-            return
-        if kind == "message":
-            d, value = _envelope(payload)
-            seq, t_ns, tag = d["seq"], d["t"], d["tag"]
-            key = _tag_key(tag)
-            if not (_is_int(seq) and _is_int(t_ns)) or d["id"] != f"{topic}#{seq}":
-                raise ValueError(f"message envelope does not match channel {topic!r}")
-            if tag[0] != log_time:
-                raise ValueError("message log time is not its tag time")
-            raw = False
-            if value is not None and len(payload) <= _INLINE:
-                seg, a, b = self._keep(value)  # the encoded value alone: no envelope to parse
-                raw = True
-            self.messages.append((key, topic, seq, t_ns, pub, value is not None, seg, a, b, raw))
-            return
-        if kind == "messages":
-            self._message_batch(topic, log_time, payload, seg, a)
-            return
-        d = _decode(payload)
-        if kind == "step":
-            flow = d["flow"]
-            if type(flow) is not str:
-                raise ValueError("step record without a flow name")
-            self.steps.append((_tag_key(d["tag"]), flow, *self._keep(payload), -1))
-        elif kind == "steps":
-            fields, rows = d["fields"], d["rows"]
-            fi, ti = fields.index("flow"), fields.index("tag")
-            seg, a, b = self._keep(payload)
-            for i, row in enumerate(rows):
-                if type(row[fi]) is not str:
-                    raise ValueError("step record without a flow name")
-                self.steps.append((_tag_key(row[ti]), row[fi], seg, a, b, i))
-            if fields == _STEP_FIELDS and all(map(is_exact_row, rows)):
-                self.exact_batches.add((seg, a))
-        elif kind == "steprows":
-            flows, _, cols = _v2_columns(d)
-            seg, a, b = self._keep(payload)
-            for i, (fi, key) in enumerate(zip(cols["flow"], cols["key"], strict=True)):
-                if not (_is_int(fi) and 0 <= fi < len(flows)):
-                    raise ValueError(f"step row {i}: bad flow index {fi!r}")
-                self.steps.append((key, flows[fi][0], seg, a, b, i))
-        elif kind == "fault":
-            self.faults.append((_tag_key(d["tag"]), len(self.faults), Fault.from_dict(d)))
-        elif kind == "drop":
-            self.drops.append((_tag_key(d["tag"]), len(self.drops), Drop.from_dict(d)))
-        elif kind == "stats":
-            if not isinstance(d, dict):
-                raise ValueError("stats record is not a dict")
-            self.stats.append((log_time, len(self.stats), bytes(payload)))
-
-    def _message_batch(self, topic: str, log_time: int, payload: Buffer, seg: int, at: int) -> None:
-        """A version-2 message batch: one entry per message, each value's bytes kept
-        inline when small, else located in the chunk (or file) for reading later."""
-        cols, data_at, data_len = _columns(payload)
-        seqs = _int_col(cols["seq"], "Q")
-        keys = _key_col(cols["key"])
-        ts, walls = _int_col(cols["t"], "Q"), _int_col(cols["wall"], "Q")
-        sizes = _int_col(cols["size"], "q")
-        scalars = cols["values"]
-        if type(scalars) is not list:
-            raise ValueError(f"message batch on {topic!r}: its values are not an array")
-        k = 0
-        n = len(seqs)
-        if not n or any(len(c) != n for c in (keys, ts, walls, sizes)):
-            raise ValueError(f"message batch on {topic!r} has columns of different lengths")
-        if not all(map(_is_int, (*seqs, *keys, *ts, *walls, *sizes))):
-            raise ValueError(f"message batch on {topic!r} holds a non-integer column value")
-        if keys[0] >> MICRO_BITS != log_time:
-            raise ValueError("message batch log time is not its first tag time")
-        mv = memoryview(payload)
-        off = data_at
-        e: _Msg
-        for j in range(n):
-            key, size = keys[j], sizes[j]
-            if key < 0:
-                raise ValueError(f"bad tag key {key!r}")
-            if size == _IN_VALUES:  # a scalar as itself: its codec bytes are plain msgpack
-                if k >= len(scalars):
-                    raise ValueError(f"message batch on {topic!r}: too few values")
-                s2, a2, b2 = self._keep(_pack_plain(scalars[k]))
-                k += 1
-                e = (key, topic, seqs[j], ts[j], walls[j], True, s2, a2, b2, True)
-            elif size < 0:
-                e = (key, topic, seqs[j], ts[j], walls[j], False, -1, 0, 0, True)
-            else:
-                if off + size > data_at + data_len:
-                    raise ValueError(f"message batch on {topic!r}: sizes exceed its data")
-                if size <= _INLINE or seg == -2:
-                    s2, a2, b2 = self._keep(mv[off : off + size])
-                    e = (key, topic, seqs[j], ts[j], walls[j], True, s2, a2, b2, True)
-                else:
-                    e = (
-                        key,
-                        topic,
-                        seqs[j],
-                        ts[j],
-                        walls[j],
-                        True,
-                        seg,
-                        at + off,
-                        at + off + size,
-                        True,
-                    )
-                off += size
-            self.messages.append(e)
-        if off != data_at + data_len or k != len(scalars):
-            raise ValueError(f"message batch on {topic!r}: sizes do not add up to its data")
-
-    def _keep(self, payload: Buffer) -> tuple[int, int, int]:
-        self.inline.append(bytes(payload))
-        return -2, len(self.inline) - 1, 0
+        self._commit(col, seg, None)
 
     def _data_end(self, body: bytes, pos: int) -> None:
         rec = self._parse(_DATA_END, body, pos)
@@ -953,13 +1114,6 @@ class _Scan:
                 raise self.corrupt(
                     at, f"statistics count {count} messages, the file holds {self.n_mcap_messages}"
                 )
-
-    def _cache_put(self, seg: int, data: Buffer) -> None:
-        self.cache[seg] = data
-        self.cache_bytes += len(data)
-        while self.cache_bytes > _CACHE_BYTES and len(self.cache) > 1:
-            _, old = self.cache.popitem(last=False)
-            self.cache_bytes -= len(old)
 
 
 def open(file: str | os.PathLike[str] | IO[bytes], *, salvage: bool = False) -> LogReader:
@@ -1074,40 +1228,32 @@ class _Parts(_Source):
 
 
 def _merge(scans: list[_Scan], sizes: list[int]) -> _Scan:
-    """One index over the parts' indexes (chunk numbers, inline slots and file offsets
-    shifted to the parts' place)."""
+    """One index over the parts' indexes (chunk numbers and file offsets shifted to the
+    parts' place; each page keeps its own part's channel table)."""
     m = _Scan.__new__(_Scan)
     first = scans[0]
     m.metadata = dict(first.metadata)
     m.library = first.library
     m.truncated = any(s.truncated for s in scans)
-    m.chunks, m.inline, m.cache, m.cache_bytes = [], [], OrderedDict(), 0
-    m.exact_batches, m.messages, m.steps = set(), [], []
+    m.chunks, m.pages = [], []
     m.faults, m.drops, m.stats, m.kinds = [], [], [], {}
     m.schemas, m.channels, m.loose, m.undeclared = {}, {}, [], {}
     m.damaged, m.size = [], sum(sizes)
     m.cut_at = None
     base = 0
     for k, (s, size) in enumerate(zip(scans, sizes, strict=True)):
-        cb, ib = len(m.chunks), len(m.inline)
-
-        def at(
-            seg: int, a: int, b: int, cb: int = cb, ib: int = ib, base: int = base
-        ) -> tuple[int, int, int]:
-            if seg >= 0:
-                return seg + cb, a, b
-            if seg == -2:
-                return seg, a + ib, b
-            return seg, a + base, b + base
-
+        cb, lb = len(m.chunks), len(m.loose)
         m.chunks += [
             _Chunk(c.record_offset + base, c.offset + base, c.length, c.compression, c.size, c.crc)
             for c in s.chunks
         ]
-        m.inline += s.inline
-        m.exact_batches |= {at(seg, a, 0)[:2] for seg, a in s.exact_batches}
-        m.messages += [(*e[:6], *at(e[6], e[7], e[8]), e[9]) for e in s.messages]
-        m.steps += [(e[0], e[1], *at(e[2], e[3], e[4]), e[5]) for e in s.steps]
+        m.pages += [
+            p.moved(
+                p.seg + cb if p.seg >= 0 else p.seg,
+                None if p.loose is None else (p.loose[0] + lb, p.loose[1] + lb),
+            )
+            for p in s.pages
+        ]
         m.faults += [(key, len(m.faults) + i, f) for i, (key, _, f) in enumerate(s.faults)]
         m.drops += [(key, len(m.drops) + i, d) for i, (key, _, d) in enumerate(s.drops)]
         m.stats += [(t, len(m.stats) + i, p) for i, (t, _, p) in enumerate(s.stats)]
@@ -1145,9 +1291,12 @@ class LogReader:
 
     Records: :meth:`steps` (tag order), :meth:`step_count`, :meth:`messages`,
     :meth:`message`, :meth:`message_index`, :meth:`faults`, :meth:`drops`, :meth:`stats`,
-    :meth:`streams`. Step records and small messages are held in memory from
-    :func:`open`; larger values are re-read and decoded on demand, so a reader opened on
-    a file object needs that object to stay open. Not thread-safe: one reader per thread.
+    :meth:`streams`. The reader holds a summary per chunk (how many records of each flow
+    and stream, their tag and seq ranges), faults, drops and statistics records — not the
+    records: iterating re-reads the chunks in order and decodes only what is asked for,
+    keeping the last few chunks read (:data:`_CACHE_BYTES`), so memory does not grow
+    with the log. A reader opened on a file object needs that object to stay open. Not
+    thread-safe: one reader per thread.
     """
 
     def __init__(self, src: _Source, scan: _Scan) -> None:
@@ -1178,15 +1327,13 @@ class LogReader:
         self._channels = scan.channels
         self.library: str = scan.library
         self._chunks = scan.chunks
-        self._inline = scan.inline
-        self._cache = scan.cache
-        self._cache_bytes = scan.cache_bytes
-        self._exact_batches = scan.exact_batches
-        self._batch_cache: OrderedDict[tuple[int, int], tuple[list[Any], list[Any], bool]] = (
-            OrderedDict()
-        )
-        self._msgs = sorted(scan.messages)
-        self._steps = sorted(scan.steps)
+        self._pages = scan.pages
+        self._n_steps = sum(p.n_steps for p in self._pages)
+        self._n_msgs = sum(p.n_msgs for p in self._pages)
+        self._cache: OrderedDict[int, _Collector] = OrderedDict()  # page number -> page
+        self._cache_bytes = 0
+        # stream -> (min seqs, max seqs, running max of max seqs, page numbers), by min seq
+        self._seq_index: dict[str, tuple[list[int], list[int], list[int], list[int]]] = {}
         self._faults = [f for *_, f in sorted(scan.faults, key=lambda e: e[:2])]
         self._drops = [d for *_, d in sorted(scan.drops, key=lambda e: e[:2])]
         self._stats = [p for *_, p in sorted(scan.stats, key=lambda e: e[:2])]
@@ -1197,7 +1344,6 @@ class LogReader:
                 if kind_topic[0] in ("message", "messages")
             }
         )
-        self._by_id: dict[str, _Msg] | None = None
         self._closed = False
 
     # -- header ----------------------------------------------------------------------
@@ -1227,13 +1373,10 @@ class LogReader:
         """Step records in (tag, flow) order: every one, or those of ``flow`` (a name or
         several) and/or with tag time in ``[start_ns, end_ns)``. Only the selected
         records are decoded."""
-        lo, hi = self._step_range(start_ns, end_ns)
-        want = _flow_filter(flow)
-        steps = self._steps
-        for i in range(lo, hi):
-            _, name, seg, a, b, row = steps[i]
-            if want is None or name in want:
-                yield self._step(seg, a, b, row)
+        for page, (_, _, seg, a, b, row) in self._step_entries(
+            _flow_filter(flow), start_ns, end_ns
+        ):
+            yield self._step(page, seg, a, b, row)
 
     def step_count(
         self,
@@ -1242,20 +1385,43 @@ class LogReader:
         start_ns: int | None = None,
         end_ns: int | None = None,
     ) -> int:
-        """How many records :meth:`steps` with these arguments yields, without decoding."""
-        lo, hi = self._step_range(start_ns, end_ns)
+        """How many records :meth:`steps` with these arguments yields (from the index;
+        only chunks that straddle ``start_ns`` or ``end_ns`` are read)."""
         want = _flow_filter(flow)
-        if want is None:
-            return hi - lo
-        return sum(1 for i in range(lo, hi) if self._steps[i][1] in want)
+        lo, hi = _key_range(start_ns, end_ns)
+        n = 0
+        for pno, info in enumerate(self._pages):
+            for name, (count, k0, k1) in info.flows.items():
+                if want is not None and name not in want:
+                    continue
+                if k0 >= lo and k1 < hi:
+                    n += count
+                elif k1 >= lo and k0 < hi:  # partly inside: count the records
+                    page = self._page(pno)
+                    n += sum(1 for e in page.steps if e[1] == name and lo <= e[0] < hi)
+        return n
 
-    def _step_range(self, start_ns: int | None, end_ns: int | None) -> tuple[int, int]:
-        lo, hi = 0, len(self._steps)
-        if start_ns is not None:
-            lo = bisect.bisect_left(self._steps, (tag_key(max(start_ns, 0), 0),))
-        if end_ns is not None:
-            hi = max(lo, bisect.bisect_left(self._steps, (tag_key(max(end_ns, 0), 0),)))
-        return lo, hi
+    def _step_entries(
+        self, want: Collection[str] | None, start_ns: int | None, end_ns: int | None
+    ) -> Iterator[tuple[_Collector, _Step]]:
+        """The index entries of the selected step records, in order, with their pages."""
+        lo, hi = _key_range(start_ns, end_ns)
+        firsts = []
+        for pno, info in enumerate(self._pages):
+            ranges = [r for f, r in info.flows.items() if want is None or f in want]
+            if ranges and min(r[1] for r in ranges) < hi and max(r[2] for r in ranges) >= lo:
+                firsts.append((max(lo, min(r[1] for r in ranges)), pno))
+
+        def entries(pno: int) -> tuple[_Collector, Sequence[_Step]]:
+            page = self._page(pno)
+            ents: Sequence[_Step] = page.steps
+            if lo > 0 or hi < _NO_KEY:
+                ents = ents[bisect.bisect_left(ents, (lo,)) : bisect.bisect_left(ents, (hi,))]
+            if want is not None and any(f not in want for f in self._pages[pno].flows):
+                ents = [e for e in ents if e[1] in want]
+            return page, ents
+
+        return _in_order(firsts, entries)
 
     def messages(
         self, stream: str | None = None, *, values: bool = True
@@ -1266,19 +1432,34 @@ class LogReader:
         """
         if stream is not None and stream not in self._streams:
             raise KeyError(self._unknown("stream", stream, self._streams))
-        for e in self._msgs:
-            if stream is None or e[1] == stream:
-                yield self._message(e, values)
+        for page, e in self._message_entries(stream):
+            yield self._message(page, e, values)
+
+    def _message_entries(self, stream: str | None) -> Iterator[tuple[_Collector, _Msg]]:
+        firsts = []
+        for pno, info in enumerate(self._pages):
+            if stream is None and info.streams:
+                firsts.append((min(r[1] for r in info.streams.values()), pno))
+            elif stream is not None and stream in info.streams:
+                firsts.append((info.streams[stream][1], pno))
+
+        def entries(pno: int) -> tuple[_Collector, Sequence[_Msg]]:
+            page = self._page(pno)
+            if stream is None or len(self._pages[pno].streams) == 1:
+                return page, page.messages
+            return page, [e for e in page.messages if e[1] == stream]
+
+        return _in_order(firsts, entries)
 
     def encoded_messages(self) -> Iterator[tuple[LoggedMessage, bytes | None]]:
         """Every message in :meth:`messages` order with its value's codec bytes, not
         decoded (None for an ID-only message; ``value`` is None): for copying logs
         (the dora backend merges its nodes' logs this way)."""
-        for e in self._msgs:
+        for page, e in self._message_entries(None):
             key, stream, seq, t_ns, wall, logged, seg, a, b, bare = e
             data: bytes | None = None
             if logged:
-                payload = self._payload(seg, a, b)
+                payload = self._payload(page, seg, a, b)
                 raw = payload if bare else _envelope(payload)[1]
                 if raw is None:
                     raise LogError(f"{self._name}: the value of {stream}#{seq} is missing")
@@ -1290,10 +1471,9 @@ class LogReader:
         return self.message_index()[id]
 
     def message_index(self) -> Mapping[str, LoggedMessage]:
-        """A read-only mapping ID -> message, decoding each value when looked up."""
-        if self._by_id is None:
-            self._by_id = {f"{e[1]}#{e[2]}": e for e in self._msgs}
-        return _MessageMap(self, self._by_id)
+        """A read-only mapping ID -> message, decoding each value when looked up (the
+        chunk holding it is found from the index and read)."""
+        return _MessageMap(self)
 
     def faults(self) -> list[Fault]:
         """Faults in tag order."""
@@ -1308,11 +1488,10 @@ class LogReader:
         return [_codec.decode(payload) for payload in self._stats]
 
     def close(self) -> None:
-        """Release the index and cached data; header attributes stay readable."""
+        """Release the chunks read; header attributes stay readable."""
         self._closed = True
         self._cache.clear()
-        self._batch_cache.clear()
-        self._inline.clear()
+        self._cache_bytes = 0
 
     def __enter__(self) -> LogReader:
         return self
@@ -1323,11 +1502,29 @@ class LogReader:
     def __repr__(self) -> str:
         cut = ", truncated" if self.truncated else ""
         return (
-            f"<LogReader {self._name} v{self.version}: {len(self._steps)} steps, "
-            f"{len(self._msgs)} messages{cut}>"
+            f"<LogReader {self._name} v{self.version}: {self._n_steps} steps, "
+            f"{self._n_msgs} messages{cut}>"
         )
 
-    # -- payload access --------------------------------------------------------------
+    # -- every entry at once (tests and tools; memory proportional to the log) -------
+
+    @property
+    def _msgs(self) -> list[_Msg]:
+        return [e for _, e in self._message_entries(None)]
+
+    @property
+    def _steps(self) -> list[_Step]:
+        return [e for _, e in self._step_entries(None, None, None)]
+
+    @property
+    def _exact_batches(self) -> set[tuple[int, int]]:
+        """Version-1 step batches in the writer's layout, by (chunk, offset)."""
+        out: set[tuple[int, int]] = set()
+        for pno in range(len(self._pages)):
+            out |= self._page(pno).exact
+        return out
+
+    # -- pages -----------------------------------------------------------------------
 
     def _unknown(self, what: str, name: str, known: list[str]) -> str:
         close = difflib.get_close_matches(name, known, n=1)
@@ -1335,85 +1532,165 @@ class LogReader:
         return f"no {what} {name!r} in {self._name}{hint}; it has: {', '.join(known) or 'none'}"
 
     def _chunk_data(self, seg: int) -> Buffer:
-        data = self._cache.get(seg)
-        if data is not None:
-            self._cache.move_to_end(seg)
-            return data
+        """Chunk ``seg``'s records, uncompressed (read again; open() checked them)."""
+        if self._closed:
+            raise ValueError("the LogReader is closed")
         chunk = self._chunks[seg]
         raw = self._src.read_at(chunk.offset, chunk.length)
         try:
-            data = _decompress(self._name, chunk, raw)
+            return _decompress(self._name, chunk, raw)
         except LogUnavailableError:
             raise
         except Exception as e:
-            raise LogError(
-                f"{self._name}: corrupt at byte offset {chunk.record_offset}: the chunk "
-                f"changed since the log was opened ({e})"
-            ) from e
-        self._cache[seg] = data
-        self._cache_bytes += len(data)
-        while self._cache_bytes > _CACHE_BYTES and len(self._cache) > 1:
+            raise self._changed(chunk.record_offset, e) from e
+
+    def _changed(self, at: int, e: Exception) -> LogError:
+        return LogError(
+            f"{self._name}: corrupt at byte offset {at}: the log changed since it was "
+            f"opened ({type(e).__name__}: {e})"
+        )
+
+    def _page(self, pno: int) -> _Collector:
+        """Page ``pno`` parsed into index entries; the last few are kept."""
+        page = self._cache.get(pno)
+        if page is not None:
+            self._cache.move_to_end(pno)
+            return page
+        info = self._pages[pno]
+        at = 0
+        try:
+            if info.seg >= 0:
+                at = self._chunks[info.seg].record_offset
+                data = memoryview(self._chunk_data(info.seg))
+                page = _Collector(info.kinds, True, True, info.skip, data)
+                p, n = 0, len(data)
+                while p < n:
+                    opcode, length = _HEAD.unpack_from(data, p)
+                    q, p = p + 9, p + 9 + length
+                    if opcode == _MESSAGE:
+                        ch, _seq, log_time, pub = _MSG_HEAD.unpack_from(data, q)
+                        page.message(ch, log_time, pub, data[q + 22 : p], info.seg, q + 22, p)
+            else:
+                assert info.loose is not None
+                recs = self._loose[info.loose[0] : info.loose[1]]
+                at = recs[0][0]
+                end = recs[-1][0] + recs[-1][1]
+                if self._closed:
+                    raise ValueError("the LogReader is closed")
+                data = memoryview(self._src.read_at(at, end - at))
+                page = _Collector(info.kinds, True, True, info.skip, data, at)
+                for pos, n in recs:
+                    body = data[pos - at + 9 : pos - at + n]
+                    ch, _seq, log_time, pub = _MSG_HEAD.unpack_from(body)
+                    page.message(ch, log_time, pub, body[22:], -1, pos + 31, pos + n)
+        except (LogError, LogUnavailableError):
+            raise
+        except ValueError as e:
+            if self._closed:
+                raise
+            raise self._changed(at, e) from e
+        except Exception as e:
+            raise self._changed(at, e) from e
+        page.finish()
+        size = page.nbytes()
+        self._cache[pno] = page
+        self._cache_bytes += size
+        while self._cache_bytes > _CACHE_BYTES and len(self._cache) > 2:
             _, old = self._cache.popitem(last=False)
-            self._cache_bytes -= len(old)
-        return data
+            self._cache_bytes -= old.nbytes()
+        return page
 
-    def _payload(self, seg: int, a: int, b: int) -> Buffer:
-        if self._closed:
-            raise ValueError("the LogReader is closed")
+    def _lookup(self, stream: str, seq: int) -> tuple[_Collector, _Msg] | None:
+        """The entry of message ``stream#seq`` and its page, or None."""
+        idx = self._seq_index.get(stream)
+        if idx is None:
+            pages = sorted(
+                (info.streams[stream][2], info.streams[stream][3], pno)
+                for pno, info in enumerate(self._pages)
+                if stream in info.streams
+            )
+            top, running = -1, []
+            for _, hi, _ in pages:
+                top = max(top, hi)
+                running.append(top)
+            idx = self._seq_index[stream] = (
+                [p[0] for p in pages],
+                [p[1] for p in pages],
+                running,
+                [p[2] for p in pages],
+            )
+        los, his, running, pnos = idx
+        i = bisect.bisect_right(los, seq) - 1
+        while i >= 0 and running[i] >= seq:
+            if his[i] >= seq:
+                page = self._page(pnos[i])
+                by_id = page.by_id
+                if by_id is None:
+                    by_id = page.by_id = {(e[1], e[2]): e for e in page.messages}
+                e = by_id.get((stream, seq))
+                if e is not None:
+                    return page, e
+            i -= 1
+        return None
+
+    def _payload(self, page: _Collector, seg: int, a: int, b: int) -> Buffer:
         if seg == -2:
-            return self._inline[a]
-        if seg < 0:
-            return self._src.read_at(a, b - a)
-        return memoryview(self._chunk_data(seg))[a:b]
+            return page.inline[a]
+        assert page.data is not None
+        return page.data[a - page.base : b - page.base]
 
-    def _decode(self, seg: int, a: int, b: int) -> Any:
-        payload = self._payload(seg, a, b)
+    def _decode(self, page: _Collector, seg: int, a: int, b: int) -> Any:
+        decoded = page.decoded.get((seg, a))
+        if decoded is not None:
+            return decoded
+        payload = self._payload(page, seg, a, b)
         try:
             return _decode(payload)
         except ValueError as e:
             raise LogError(f"{self._name}: cannot decode a record read earlier: {e}") from e
 
-    def _batch(self, seg: int, a: int, b: int) -> tuple[list[Any], list[Any], bool]:
-        """A step-record batch: ``(fields, rows, exact)``; ``exact`` when :func:`open`
-        found it in the writer's layout (``is_exact_row``). The last few are kept
-        decoded."""
-        key = (seg, a)
-        batch = self._batch_cache.get(key)
-        if batch is None:
-            raw = self._decode(seg, a, b)
-            if "layout" in raw:  # version 2: rows by index, made exact rows here
-                try:
-                    rows = _v2_rows(raw, self._hash_of)
-                except (LookupError, TypeError, ValueError) as e:
-                    raise LogError(f"{self._name}: malformed step rows: {e}") from e
-                batch = (_STEP_FIELDS, rows, True)
-            else:
-                batch = (raw["fields"], raw["rows"], key in self._exact_batches)
-            self._batch_cache[key] = batch
-            if len(self._batch_cache) > 8:
-                self._batch_cache.popitem(last=False)
+    def _batch(
+        self, page: _Collector, seg: int, a: int, b: int, want: frozenset[str] | None = None
+    ) -> tuple[list[Any], list[Any], bool]:
+        """A step-record batch: ``(fields, rows, exact)``; ``exact`` when it is in the
+        writer's layout (``is_exact_row``). A version-2 batch's rows are built only for
+        the flows in ``want`` (others are None). Kept with the page."""
+        got = page.rows.get((seg, a))
+        if got is not None and (got[0] is None or got[0] == want):
+            return got[1]
+        raw = self._decode(page, seg, a, b)
+        if "layout" in raw:  # version 2: rows by index, made exact rows here
+            try:
+                rows = _v2_rows(raw, self._hash_of, want)
+            except (LookupError, TypeError, ValueError) as e:
+                raise LogError(f"{self._name}: malformed step rows: {e}") from e
+            batch = (_STEP_FIELDS, rows, True)
+        else:
+            batch = (raw["fields"], raw["rows"], (seg, a) in page.exact)
+            want = None
+        page.rows[(seg, a)] = (want, batch)
         return batch
 
     def _hash_of(self, mid: str) -> str:
         """The output hash of message ``mid`` from its logged bytes (``hash_value``
         of a value that is not a numpy array is the blake2b-64 of its codec bytes)."""
-        if self._by_id is None:
-            self._by_id = {f"{e[1]}#{e[2]}": e for e in self._msgs}
-        e = self._by_id.get(mid)
-        if e is None or not e[5]:
+        stream, _, seq = mid.rpartition("#")
+        found = self._lookup(stream, int(seq)) if seq.isdigit() else None
+        if found is None or not found[1][5]:
             raise ValueError(f"the hash of output {mid} is left to its value, which is not logged")
-        payload = self._payload(e[6], e[7], e[8])
+        page, e = found
+        payload = self._payload(page, e[6], e[7], e[8])
         data = payload if e[9] else _envelope(payload)[1]
         if data is None:
             raise ValueError(f"output {mid} has no value to hash")
         return hashlib.blake2b(data, digest_size=8).hexdigest()
 
-    def _step(self, seg: int, a: int, b: int, row: int) -> StepRecord:
+    def _step(self, page: _Collector, seg: int, a: int, b: int, row: int) -> StepRecord:
         d: Any
         if row < 0:
-            d = self._decode(seg, a, b)
+            d = self._decode(page, seg, a, b)
         else:
-            fields, rows, exact = self._batch(seg, a, b)
+            fields, rows, exact = self._batch(page, seg, a, b)
             if exact:
                 return StepRecord.from_row(rows[row])
             d = rows[row]
@@ -1427,30 +1704,26 @@ class LogReader:
         ``StepRecord.FIELDS`` order) — replay's hot path. Rows in the writer's layout
         are handed out as decoded, without building a record: they may be shared with
         later calls, so callers must not change them."""
-        lo, hi = self._step_range(None, end_ns)
-        steps = self._steps
+        want = frozenset(flows)
+        last_page: _Collector | None = None
         last_seg = last_a = -3
         rows: list[Any] = []
         exact = False
-        for i in range(lo, hi):
-            _, name, seg, a, b, row = steps[i]
-            if name not in flows:
-                continue
+        for page, (_, _, seg, a, b, row) in self._step_entries(want, None, end_ns):
             if row >= 0:
-                if a != last_a or seg != last_seg:
-                    _, rows, exact = self._batch(seg, a, b)
-                    last_seg, last_a = seg, a
+                if a != last_a or seg != last_seg or page is not last_page:
+                    _, rows, exact = self._batch(page, seg, a, b, want)
+                    last_page, last_seg, last_a = page, seg, a
                 if exact:
                     yield rows[row]
                     continue
-            rec = self._step(seg, a, b, row)
-            yield rec.to_row()
+            yield self._step(page, seg, a, b, row).to_row()
 
-    def _message(self, e: _Msg, values: bool) -> LoggedMessage:
+    def _message(self, page: _Collector, e: _Msg, values: bool) -> LoggedMessage:
         key, stream, seq, t_ns, wall, logged, seg, a, b, bare = e
         value = None
         if values and logged:
-            payload = self._payload(seg, a, b)
+            payload = self._payload(page, seg, a, b)
             try:
                 raw = payload if bare else _envelope(payload)[1]
                 if raw is None:
@@ -1461,6 +1734,57 @@ class LogReader:
                     f"{self._name}: cannot decode the value of {stream}#{seq}: {err}"
                 ) from err
         return LoggedMessage(stream, seq, key, t_ns, value, logged=logged, wall_ns=wall)
+
+
+_NO_KEY = 1 << 64  # above every tag key
+
+
+def _key_range(start_ns: int | None, end_ns: int | None) -> tuple[int, int]:
+    """Tag keys ``[lo, hi)`` of tag times ``[start_ns, end_ns)``."""
+    lo = 0 if start_ns is None else tag_key(max(start_ns, 0), 0)
+    hi = _NO_KEY if end_ns is None else tag_key(max(end_ns, 0), 0)
+    return lo, max(lo, hi)
+
+
+def _in_order(
+    firsts: list[tuple[int, int]],
+    entries: Callable[[int], tuple[_Collector, Sequence[Any]]],
+) -> Iterator[tuple[_Collector, Any]]:
+    """The entries of several pages merged in order (entries sort by tag key, then
+    name; equal ones in page order). ``firsts``: ``(lowest tag key, page number)`` of
+    each page to read; ``entries(page number)``: the page and its sorted entries. A
+    page is read only when the merge reaches its lowest key, and let go when done, so
+    few are held at once (pages of a log overlap little in time)."""
+    firsts.sort()
+    heap: list[tuple[int, str, int, int]] = []
+    held: dict[int, tuple[_Collector, Sequence[Any]]] = {}
+    nxt, n = 0, len(firsts)
+    while True:
+        while nxt < n and (not heap or firsts[nxt][0] <= heap[0][0]):
+            pno = firsts[nxt][1]
+            nxt += 1
+            page, ents = entries(pno)
+            if ents:
+                held[pno] = (page, ents)
+                e = ents[0]
+                heapq.heappush(heap, (e[0], e[1], pno, 0))
+        if not heap:
+            return
+        _, _, pno, i = heap[0]
+        page, ents = held[pno]
+        e = ents[i]
+        i += 1
+        if i < len(ents):
+            nx = ents[i]
+            if len(heap) == 1 and (nxt == n or firsts[nxt][0] > nx[0]):
+                # the only page open: run on through it while no other page can come first
+                heap[0] = (nx[0], nx[1], pno, i)
+            else:
+                heapq.heapreplace(heap, (nx[0], nx[1], pno, i))
+        else:
+            heapq.heappop(heap)
+            del held[pno]
+        yield page, e
 
 
 _STEP_FIELDS = list(StepRecord.FIELDS)
@@ -1603,11 +1927,15 @@ def _str_list(x: Any, what: str) -> list[str]:
     raise ValueError(f"bad {what} {x!r}")
 
 
-def _v2_rows(d: dict[str, Any], hash_of: Callable[[str], str]) -> list[list[Any]]:
+def _v2_rows(
+    d: dict[str, Any], hash_of: Callable[[str], str], want: Collection[str] | None = None
+) -> list[Any]:
     """A version-2 step batch as exact version-1 rows (``StepRow`` order, IDs as
     strings, hashes as hex; ``hash_of(id)`` gives an output's hash the row leaves to
-    the logged value). Raises ValueError/TypeError/LookupError if malformed."""
+    the logged value); with ``want``, rows of other flows are None (not built). Raises
+    ValueError/TypeError/LookupError if malformed."""
     flows, _, c = _v2_columns(d)
+    skip = [want is not None and f[0] not in want for f in flows]
     prefixes = [f"{name}#" for name in d["layout"]["streams"]]
     # Per flow: name, ports with the ID prefix of the stream each reads, out prefix.
     plan = [
@@ -1625,7 +1953,7 @@ def _v2_rows(d: dict[str, Any], hash_of: Callable[[str], str]) -> list[list[Any]
     for name in ("tick", "wall_start", "wall_end"):
         if not all(map(_is_int, c[name])):
             raise ValueError(f"step rows column {name!r} holds a non-integer")
-    out: list[list[Any]] = []
+    out: list[Any] = []
     append = out.append
     for fi, tick, key, skipped, sels, outs, events, detail, we, late, ws, hashes in zip(
         c["flow"],
@@ -1642,6 +1970,9 @@ def _v2_rows(d: dict[str, Any], hash_of: Callable[[str], str]) -> list[list[Any]
         c["hashes"],
         strict=True,
     ):
+        if skip[fi]:
+            append(None)
+            continue
         name, ports, out_prefix = plan[fi]
         if type(sels) is not list or len(sels) != len(ports):
             raise ValueError(f"step of {name!r}: {len(ports)} ports but selections {sels!r}")
@@ -1696,26 +2027,38 @@ def _flow_filter(flow: str | Collection[str] | None) -> Collection[str] | None:
 
 
 class _MessageMap(Mapping[str, LoggedMessage]):
-    """ID -> message; each lookup decodes the value afresh (callers may mutate it)."""
+    """ID -> message; each lookup finds the chunk from the index and decodes the value
+    afresh (callers may mutate it)."""
 
-    def __init__(self, reader: LogReader, by_id: dict[str, _Msg]) -> None:
+    def __init__(self, reader: LogReader) -> None:
         self._reader = reader
-        self._by_id = by_id
+
+    def _find(self, id: object) -> tuple[_Collector, _Msg] | None:
+        if type(id) is not str:
+            return None
+        stream, _, seq = id.rpartition("#")
+        if not seq.isdigit():
+            return None
+        return self._reader._lookup(stream, int(seq))
 
     def __getitem__(self, id: str) -> LoggedMessage:
-        e = self._by_id.get(id)
-        if e is None:
+        found = self._find(id)
+        if found is None:
             r = self._reader
             raise KeyError(
                 f"no message {id!r} in {r._name} (streams: {', '.join(r._streams) or 'none'})"
             )
-        return self._reader._message(e, True)
+        return self._reader._message(*found, True)
+
+    def get(self, id: str, default: Any = None) -> Any:
+        found = self._find(id)
+        return default if found is None else self._reader._message(*found, True)
 
     def __contains__(self, id: object) -> bool:
-        return id in self._by_id
+        return self._find(id) is not None
 
     def __iter__(self) -> Iterator[str]:
-        return iter(self._by_id)
+        return (f"{e[1]}#{e[2]}" for _, e in self._reader._message_entries(None))
 
     def __len__(self) -> int:
-        return len(self._by_id)
+        return self._reader._n_msgs

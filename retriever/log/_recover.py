@@ -232,7 +232,7 @@ def _write(
                 progress(at, total)
         w.finish()
     rec.steps = reader.step_count()
-    rec.messages = len(reader._msgs)
+    rec.messages = reader._n_msgs
     rec.faults = len(reader.faults())
     rec.drops = len(reader.drops())
     rec.stats = len(reader._stats)
@@ -252,7 +252,7 @@ def _add(w: Any, channels: dict[int, int], body: memoryview) -> None:
 def _gaps(reader: LogReader) -> tuple[list[Gap], list[Gap]]:
     """Missing seqs per stream and missing ticks per flow, from the records kept."""
     streams: dict[str, list[tuple[int, int]]] = {}
-    for key, stream, seq, *_ in reader._msgs:
+    for _, (key, stream, seq, *_) in reader._message_entries(None):
         streams.setdefault(stream, []).append((seq, key_tag(key)[0]))
     flows: dict[str, list[tuple[int, int]]] = {}
     for r in reader.steps():
@@ -278,7 +278,7 @@ def _check(dst: str, rec: Recovery) -> None:
     """The fixed file opens strictly and holds exactly the records kept."""
     r = open_log(dst)
     try:
-        got = (r.step_count(), len(r._msgs), len(r.faults()), len(r.drops()), len(r._stats))
+        got = (r.step_count(), r._n_msgs, len(r.faults()), len(r.drops()), len(r._stats))
         want = (rec.steps, rec.messages, rec.faults, rec.drops, rec.stats)
         if got != want or r.truncated or r.damaged:
             raise LogError(
