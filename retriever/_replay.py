@@ -160,9 +160,9 @@ class _Trace:
         if m is not None:
             cache.move_to_end(msg_id)
             return m
-        if msg_id not in lazy:
+        m = lazy.get(msg_id)
+        if m is None:
             return None
-        m = lazy[msg_id]
         if type(m.value) is np.ndarray:
             m.value.setflags(write=False)
         cache[msg_id] = m

@@ -76,11 +76,12 @@ _MSG_HEAD = struct.Struct("<HIQQ")
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
 _TAIL_LEN = 9 + 20 + 8  # footer record + trailing magic
 _MAX_CHUNK = 4 << 30
-_INLINE = 1024  # payloads up to this size stay in memory after open(); larger are re-read
+_INLINE = 1024  # payloads up to this size stay with a page read; larger are re-read
 _ENVELOPE_PREFIX = 4096  # the fields before "value" (id, seq, t, tag) fit in this
 
 Buffer = bytes | bytearray | memoryview
-_CACHE_BYTES = 64 << 20
+_CACHE_BYTES = 64 << 20  # pages read (their entries and small payloads), at most
+_CHUNK_CACHE_BYTES = 64 << 20  # chunks read for their large payloads, at most
 
 # MCAP opcodes (spec; mirrored from mcap.opcode.Opcode so they can be constants here).
 _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
@@ -369,7 +370,10 @@ class _Collector:
         self.inline: list[bytes] = []
         self.exact: set[tuple[int, int]] = set()  # v1 batches in the writer's layout
         self.decoded: dict[tuple[int, int], Any] = {}  # step batches decoded while parsing
+        self.columns: dict[tuple[int, int], tuple[list[Any], dict[str, list[Any]]]] = {}
         # step batches as rows: (seg, a) -> (the flows built or None: all, the batch)
+        self.small: dict[tuple[int, int], bytes] = {}  # compact(): payloads kept
+        self.nbytes = 0  # compact(): about how much memory the page holds
         self.rows: dict[
             tuple[int, int], tuple[frozenset[str] | None, tuple[list[Any], list[Any], bool]]
         ] = {}
@@ -384,11 +388,29 @@ class _Collector:
         self.flow_sum: dict[str, list[int]] = {}
         self.stream_sum: dict[str, list[int]] = {}
 
-    def nbytes(self) -> int:
-        """A rough size of a loaded page (its data, kept bytes and entries)."""
-        data = 0 if self.data is None else len(self.data)
-        kept = sum(map(len, self.inline))
-        return data + kept + 200 * (len(self.messages) + len(self.steps)) + 1024
+    def compact(self) -> None:
+        """Keep the small payloads (copied) and let go of the page's data: a large
+        value is re-read from its chunk when asked for."""
+        data, base = self.data, self.base
+        if data is None:
+            return
+        small = self.small
+        for e in self.messages:
+            seg, a, b = e[6], e[7], e[8]
+            if e[5] and seg != -2 and b - a <= _INLINE:
+                small[(seg, a)] = bytes(data[a - base : b - base])
+        for st in self.steps:
+            seg, a, b = st[2], st[3], st[4]
+            if seg != -2 and (seg, a) not in self.decoded and (seg, a) not in small:
+                small[(seg, a)] = bytes(data[a - base : b - base])
+        self.data = None
+        self.nbytes = (
+            sum(map(len, self.inline))
+            + sum(map(len, small.values()))
+            + 150 * (len(self.messages) + len(self.steps) + len(small))
+            + sum(60 * d.get("n", 0) * len(d) for d in self.decoded.values() if type(d) is dict)
+            + 1024
+        )
 
     def _keep(self, payload: Buffer) -> tuple[int, int, int]:
         if not self.entries:
@@ -485,6 +507,7 @@ class _Collector:
             loc = (seg, a, b)
             if self.entries:
                 self.decoded[loc[:2]] = d
+                self.columns[loc[:2]] = (flows, cols)
             for i, (fi, key) in enumerate(zip(cols["flow"], cols["key"], strict=True)):
                 if not (_is_int(fi) and 0 <= fi < len(flows)):
                     raise ValueError(f"step row {i}: bad flow index {fi!r}")
@@ -507,28 +530,11 @@ class _Collector:
         ts, walls = _int_col(cols["t"], "Q"), _int_col(cols["wall"], "Q")
         sizes = _int_col(cols["size"], "q")
         scalars = cols["values"]
-        if type(scalars) is not list:
-            raise ValueError(f"message batch on {topic!r}: its values are not an array")
-        n = len(seqs)
-        if not n or any(len(c) != n for c in (keys, ts, walls, sizes)):
-            raise ValueError(f"message batch on {topic!r} has columns of different lengths")
-        if not all(map(_is_int, (*seqs, *keys, *ts, *walls, *sizes))):
-            raise ValueError(f"message batch on {topic!r} holds a non-integer column value")
-        if keys[0] >> MICRO_BITS != log_time:
-            raise ValueError("message batch log time is not its first tag time")
-        if min(keys) < 0:
-            raise ValueError(f"bad tag key {min(keys)!r}")
-        k = sum(1 for size in sizes if size == _IN_VALUES)
-        if k != len(scalars):
-            raise ValueError(f"message batch on {topic!r}: {k} values in its values array")
-        if sum(size for size in sizes if size >= 0) != data_len:
-            raise ValueError(f"message batch on {topic!r}: sizes do not add up to its data")
-        if not self.entries:
-            for v in scalars:
-                if type(v) not in (int, float, str, bool, type(None)):
-                    raise ValueError(f"a message batch's values array holds {type(v).__name__}")
-            self._msg_sum(topic, n, min(keys), min(seqs), max(seqs))
+        if not self.entries:  # checked once, at open (the chunk CRC covers re-reads)
+            self._check_batch(topic, log_time, seqs, keys, ts, walls, sizes, scalars, data_len)
+            self._msg_sum(topic, len(seqs), min(keys), min(seqs), max(seqs))
             return
+        n = len(seqs)
         off = data_at
         k = 0
         e: _Msg
@@ -556,6 +562,38 @@ class _Collector:
                 )
                 off += size
             append(e)
+
+    @staticmethod
+    def _check_batch(
+        topic: str,
+        log_time: int,
+        seqs: list[Any],
+        keys: list[Any],
+        ts: list[Any],
+        walls: list[Any],
+        sizes: list[Any],
+        scalars: Any,
+        data_len: int,
+    ) -> None:
+        if type(scalars) is not list:
+            raise ValueError(f"message batch on {topic!r}: its values are not an array")
+        n = len(seqs)
+        if not n or any(len(c) != n for c in (keys, ts, walls, sizes)):
+            raise ValueError(f"message batch on {topic!r} has columns of different lengths")
+        if not all(map(_is_int, (*seqs, *keys, *ts, *walls, *sizes))):
+            raise ValueError(f"message batch on {topic!r} holds a non-integer column value")
+        if keys[0] >> MICRO_BITS != log_time:
+            raise ValueError("message batch log time is not its first tag time")
+        if min(keys) < 0:
+            raise ValueError(f"bad tag key {min(keys)!r}")
+        k = sum(1 for size in sizes if size == _IN_VALUES)
+        if k != len(scalars):
+            raise ValueError(f"message batch on {topic!r}: {k} values in its values array")
+        if sum(size for size in sizes if size >= 0) != data_len:
+            raise ValueError(f"message batch on {topic!r}: sizes do not add up to its data")
+        for v in scalars:
+            if type(v) not in (int, float, str, bool, type(None)):
+                raise ValueError(f"a message batch's values array holds {type(v).__name__}")
 
     def finish(self) -> None:
         """Entries: sorted, as the reader hands them out."""
@@ -1332,6 +1370,8 @@ class LogReader:
         self._n_msgs = sum(p.n_msgs for p in self._pages)
         self._cache: OrderedDict[int, _Collector] = OrderedDict()  # page number -> page
         self._cache_bytes = 0
+        self._chunk_cache: OrderedDict[int, Buffer] = OrderedDict()  # for large values
+        self._chunk_cache_bytes = 0
         # stream -> (min seqs, max seqs, running max of max seqs, page numbers), by min seq
         self._seq_index: dict[str, tuple[list[int], list[int], list[int], list[int]]] = {}
         self._faults = [f for *_, f in sorted(scan.faults, key=lambda e: e[:2])]
@@ -1492,6 +1532,8 @@ class LogReader:
         self._closed = True
         self._cache.clear()
         self._cache_bytes = 0
+        self._chunk_cache.clear()
+        self._chunk_cache_bytes = 0
 
     def __enter__(self) -> LogReader:
         return self
@@ -1592,13 +1634,32 @@ class LogReader:
         except Exception as e:
             raise self._changed(at, e) from e
         page.finish()
-        size = page.nbytes()
+        page.compact()
         self._cache[pno] = page
-        self._cache_bytes += size
+        self._cache_bytes += page.nbytes
         while self._cache_bytes > _CACHE_BYTES and len(self._cache) > 2:
             _, old = self._cache.popitem(last=False)
-            self._cache_bytes -= old.nbytes()
+            self._cache_bytes -= old.nbytes
         return page
+
+    def _large(self, seg: int, a: int, b: int) -> Buffer:
+        """Bytes ``[a, b)`` of chunk ``seg`` (or of the file, ``seg`` -1), for a value
+        a page did not keep; the last chunks read are kept."""
+        if seg < 0:
+            if self._closed:
+                raise ValueError("the LogReader is closed")
+            return self._src.read_at(a, b - a)
+        data = self._chunk_cache.get(seg)
+        if data is None:
+            data = self._chunk_data(seg)
+            self._chunk_cache[seg] = data
+            self._chunk_cache_bytes += len(data)
+            while self._chunk_cache_bytes > _CHUNK_CACHE_BYTES and len(self._chunk_cache) > 1:
+                _, old = self._chunk_cache.popitem(last=False)
+                self._chunk_cache_bytes -= len(old)
+        else:
+            self._chunk_cache.move_to_end(seg)
+        return memoryview(data)[a:b]
 
     def _lookup(self, stream: str, seq: int) -> tuple[_Collector, _Msg] | None:
         """The entry of message ``stream#seq`` and its page, or None."""
@@ -1636,8 +1697,11 @@ class LogReader:
     def _payload(self, page: _Collector, seg: int, a: int, b: int) -> Buffer:
         if seg == -2:
             return page.inline[a]
-        assert page.data is not None
-        return page.data[a - page.base : b - page.base]
+        data = page.data
+        if data is not None:
+            return data[a - page.base : b - page.base]
+        kept = page.small.get((seg, a))
+        return kept if kept is not None else self._large(seg, a, b)
 
     def _decode(self, page: _Collector, seg: int, a: int, b: int) -> Any:
         decoded = page.decoded.get((seg, a))
@@ -1661,7 +1725,7 @@ class LogReader:
         raw = self._decode(page, seg, a, b)
         if "layout" in raw:  # version 2: rows by index, made exact rows here
             try:
-                rows = _v2_rows(raw, self._hash_of, want)
+                rows = _v2_rows(raw, self._hash_of, want, page.columns.get((seg, a)))
             except (LookupError, TypeError, ValueError) as e:
                 raise LogError(f"{self._name}: malformed step rows: {e}") from e
             batch = (_STEP_FIELDS, rows, True)
@@ -1790,6 +1854,7 @@ def _in_order(
 _STEP_FIELDS = list(StepRecord.FIELDS)
 
 
+_UNSET: Any = object()  # no selections seen yet
 _IN_VALUES = -2  # a version-2 message batch's size of a value in its values array
 
 
@@ -1928,13 +1993,20 @@ def _str_list(x: Any, what: str) -> list[str]:
 
 
 def _v2_rows(
-    d: dict[str, Any], hash_of: Callable[[str], str], want: Collection[str] | None = None
+    d: dict[str, Any],
+    hash_of: Callable[[str], str],
+    want: Collection[str] | None = None,
+    columns: tuple[list[Any], dict[str, list[Any]]] | None = None,
 ) -> list[Any]:
     """A version-2 step batch as exact version-1 rows (``StepRow`` order, IDs as
     strings, hashes as hex; ``hash_of(id)`` gives an output's hash the row leaves to
     the logged value); with ``want``, rows of other flows are None (not built). Raises
-    ValueError/TypeError/LookupError if malformed."""
-    flows, _, c = _v2_columns(d)
+    ValueError/TypeError/LookupError if malformed. ``columns``: ``_v2_columns(d)``'s
+    flows and columns, when they are at hand."""
+    if columns is None:
+        flows, _, c = _v2_columns(d)
+    else:
+        flows, c = columns
     skip = [want is not None and f[0] not in want for f in flows]
     prefixes = [f"{name}#" for name in d["layout"]["streams"]]
     # Per flow: name, ports with the ID prefix of the stream each reads, out prefix.
@@ -1955,6 +2027,11 @@ def _v2_rows(
             raise ValueError(f"step rows column {name!r} holds a non-integer")
     out: list[Any] = []
     append = out.append
+    # A fast flow reads a slower stream's same message many steps running: rows with
+    # the selections of the flow's previous row share its consumed map (rows are not
+    # to be changed; StepRecord.from_row copies).
+    last_sels: list[Any] = [_UNSET] * len(flows)
+    last_consumed: list[Any] = [None] * len(flows)
     for fi, tick, key, skipped, sels, outs, events, detail, we, late, ws, hashes in zip(
         c["flow"],
         c["tick"],
@@ -1974,12 +2051,16 @@ def _v2_rows(
             append(None)
             continue
         name, ports, out_prefix = plan[fi]
-        if type(sels) is not list or len(sels) != len(ports):
-            raise ValueError(f"step of {name!r}: {len(ports)} ports but selections {sels!r}")
-        consumed = {
-            p: [f"{pre}{sel}"] if type(sel) is int else _v2_ids(pre, sel)
-            for (p, pre), sel in zip(ports, sels, strict=True)
-        }
+        if sels == last_sels[fi]:
+            consumed = last_consumed[fi]
+        else:
+            if type(sels) is not list or len(sels) != len(ports):
+                raise ValueError(f"step of {name!r}: {len(ports)} ports but selections {sels!r}")
+            consumed = {
+                p: [f"{pre}{sel}"] if type(sel) is int else _v2_ids(pre, sel)
+                for (p, pre), sel in zip(ports, sels, strict=True)
+            }
+            last_sels[fi], last_consumed[fi] = sels, consumed
         if outs is None:
             ids: list[str] = []
         elif type(outs) is int:
