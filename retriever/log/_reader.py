@@ -80,8 +80,11 @@ _INLINE = 1024  # payloads up to this size stay with a page read; larger are re-
 _ENVELOPE_PREFIX = 4096  # the fields before "value" (id, seq, t, tag) fit in this
 
 Buffer = bytes | bytearray | memoryview
-_CACHE_BYTES = 64 << 20  # pages read (their entries and small payloads), at most
-_CHUNK_CACHE_BYTES = 64 << 20  # chunks read for their large payloads, at most
+_CACHE_BYTES = 32 << 20  # pages read (their entries and small payloads), at most
+_CHUNK_CACHE_BYTES = 32 << 20  # chunks read for their large payloads, at most
+# What a page read holds per record beyond its payload bytes (entries; a step's decoded
+# batch and its row), measured with tracemalloc on the canonical agent's log.
+_MSG_BYTES, _STEP_BYTES = 400, 2000
 
 # MCAP opcodes (spec; mirrored from mcap.opcode.Opcode so they can be constants here).
 _HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK, _MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
@@ -305,11 +308,24 @@ _LOOSE_BYTES = 4 << 20  # ...and bytes (then the page ends after the message)
 
 
 class _PageInfo:
-    """What :func:`open` keeps of one page: where it is and, per flow and stream, how
-    many records it holds and their tag-key (and seq) range. The index of a log is a
-    list of these: proportional to its chunks, not to its records."""
+    """What :func:`open` keeps of one page: where it is, how many records of each flow
+    and messages of each stream it holds, their tag-key range and each stream's seq
+    range. The index of a log is a list of these: proportional to its chunks, not to
+    its records (about 2 KB each)."""
 
-    __slots__ = ("flows", "kinds", "loose", "n_msgs", "n_steps", "seg", "skip", "streams")
+    __slots__ = (
+        "flows",
+        "kinds",
+        "loose",
+        "msg_lo",
+        "n_msgs",
+        "n_steps",
+        "seg",
+        "skip",
+        "step_hi",
+        "step_lo",
+        "streams",
+    )
 
     def __init__(
         self,
@@ -317,21 +333,24 @@ class _PageInfo:
         loose: tuple[int, int] | None,
         kinds: dict[int, tuple[str | None, str]],
         col: _Collector,
+        names: dict[str, str],
     ) -> None:
         self.seg = seg  # the chunk number; -1: messages outside chunks...
         self.loose = loose  # ...those of LogReader._loose[i:j]
         self.kinds = kinds  # channel id -> (kind, topic) of this page's file
         self.skip = frozenset(col.undeclared)
-        #: flow -> (records, min tag key, max tag key)
-        self.flows: dict[str, tuple[int, int, int]] = {
-            f: (s[0], s[1], s[2]) for f, s in col.flow_sum.items()
+        #: flow -> records; the lowest and highest tag key among them
+        self.flows: dict[str, int] = {names.setdefault(f, f): v[0] for f, v in col.flow_sum.items()}
+        fs = col.flow_sum.values()
+        self.step_lo = min((v[1] for v in fs), default=0)
+        self.step_hi = max((v[2] for v in fs), default=-1)
+        #: stream -> (messages, min seq, max seq); the lowest tag key among them
+        self.streams: dict[str, tuple[int, int, int]] = {
+            names.setdefault(t, t): (v[0], v[2], v[3]) for t, v in col.stream_sum.items()
         }
-        #: stream -> (messages, min tag key, min seq, max seq)
-        self.streams: dict[str, tuple[int, int, int, int]] = {
-            t: (s[0], s[1], s[2], s[3]) for t, s in col.stream_sum.items()
-        }
-        self.n_steps = sum(s[0] for s in col.flow_sum.values())
-        self.n_msgs = sum(s[0] for s in col.stream_sum.values())
+        self.msg_lo = min((v[1] for v in col.stream_sum.values()), default=0)
+        self.n_steps = sum(self.flows.values())
+        self.n_msgs = sum(v[0] for v in self.streams.values())
 
     def moved(self, seg: int, loose: tuple[int, int] | None) -> _PageInfo:
         """This page at another place (the parts of a split log read as one)."""
@@ -407,8 +426,8 @@ class _Collector:
         self.nbytes = (
             sum(map(len, self.inline))
             + sum(map(len, small.values()))
-            + 150 * (len(self.messages) + len(self.steps) + len(small))
-            + sum(60 * d.get("n", 0) * len(d) for d in self.decoded.values() if type(d) is dict)
+            + _MSG_BYTES * len(self.messages)
+            + _STEP_BYTES * len(self.steps)
             + 1024
         )
 
@@ -630,6 +649,7 @@ class _Scan:
         self.chunks: list[_Chunk] = []
         self.expect_index: dict[int, list[tuple[int, int]]] = {}
         self.pages: list[_PageInfo] = []
+        self.names: dict[str, str] = {}  # flow and stream names, one str object each
         self.loose_page: _Collector | None = None  # messages outside chunks, being read
         self.loose_from = 0  # index in self.loose where loose_page starts
         self.faults: list[tuple[int, int, Fault]] = []
@@ -1054,7 +1074,7 @@ class _Scan:
         for ch, n in col.undeclared.items():
             self.undeclared[ch] = self.undeclared.get(ch, 0) + n
         if col.flow_sum or col.stream_sum:
-            self.pages.append(_PageInfo(seg, loose, self.kinds, col))
+            self.pages.append(_PageInfo(seg, loose, self.kinds, col, self.names))
 
     def _end_loose(self) -> None:
         col = self.loose_page
@@ -1431,26 +1451,30 @@ class LogReader:
         lo, hi = _key_range(start_ns, end_ns)
         n = 0
         for pno, info in enumerate(self._pages):
-            for name, (count, k0, k1) in info.flows.items():
-                if want is not None and name not in want:
-                    continue
-                if k0 >= lo and k1 < hi:
-                    n += count
-                elif k1 >= lo and k0 < hi:  # partly inside: count the records
-                    page = self._page(pno)
-                    n += sum(1 for e in page.steps if e[1] == name and lo <= e[0] < hi)
+            k0, k1 = info.step_lo, info.step_hi
+            if not info.flows or k1 < lo or k0 >= hi:
+                continue
+            if k0 >= lo and k1 < hi:
+                n += sum(c for f, c in info.flows.items() if want is None or f in want)
+            elif want is None or not want.isdisjoint(info.flows):  # partly inside: count
+                n += sum(
+                    1
+                    for e in self._page(pno).steps
+                    if (want is None or e[1] in want) and lo <= e[0] < hi
+                )
         return n
 
     def _step_entries(
-        self, want: Collection[str] | None, start_ns: int | None, end_ns: int | None
+        self, want: set[str] | frozenset[str] | None, start_ns: int | None, end_ns: int | None
     ) -> Iterator[tuple[_Collector, _Step]]:
         """The index entries of the selected step records, in order, with their pages."""
         lo, hi = _key_range(start_ns, end_ns)
         firsts = []
         for pno, info in enumerate(self._pages):
-            ranges = [r for f, r in info.flows.items() if want is None or f in want]
-            if ranges and min(r[1] for r in ranges) < hi and max(r[2] for r in ranges) >= lo:
-                firsts.append((max(lo, min(r[1] for r in ranges)), pno))
+            if not info.flows or (want is not None and want.isdisjoint(info.flows)):
+                continue
+            if info.step_lo < hi and info.step_hi >= lo:
+                firsts.append((max(lo, info.step_lo), pno))
 
         def entries(pno: int) -> tuple[_Collector, Sequence[_Step]]:
             page = self._page(pno)
@@ -1478,10 +1502,8 @@ class LogReader:
     def _message_entries(self, stream: str | None) -> Iterator[tuple[_Collector, _Msg]]:
         firsts = []
         for pno, info in enumerate(self._pages):
-            if stream is None and info.streams:
-                firsts.append((min(r[1] for r in info.streams.values()), pno))
-            elif stream is not None and stream in info.streams:
-                firsts.append((info.streams[stream][1], pno))
+            if info.streams and (stream is None or stream in info.streams):
+                firsts.append((info.msg_lo, pno))
 
         def entries(pno: int) -> tuple[_Collector, Sequence[_Msg]]:
             page = self._page(pno)
@@ -1666,7 +1688,7 @@ class LogReader:
         idx = self._seq_index.get(stream)
         if idx is None:
             pages = sorted(
-                (info.streams[stream][2], info.streams[stream][3], pno)
+                (info.streams[stream][1], info.streams[stream][2], pno)
                 for pno, info in enumerate(self._pages)
                 if stream in info.streams
             )
@@ -2101,7 +2123,7 @@ def _v2_rows(
     return out
 
 
-def _flow_filter(flow: str | Collection[str] | None) -> Collection[str] | None:
+def _flow_filter(flow: str | Collection[str] | None) -> set[str] | None:
     if flow is None:
         return None
     return {flow} if isinstance(flow, str) else set(flow)
