@@ -1,15 +1,21 @@
 """Memory of a long run of the canonical agent, by ``run(keep=...)`` (docs/design.md §7.7).
 
     python benchmarks/bench_memory.py [--minutes 10] [--no-log]
+    python benchmarks/bench_memory.py --read LOG [LOG ...]
 
 Each measurement is a fresh subprocess (peak RSS of the whole run, ``ru_maxrss``): the
 canonical agent of ``deploy/agents/canonical.py`` on the sim backend for ``--minutes``
 of sim time and a tenth of that (at least 2 min: a ``keep="none"`` run compacts every
 10 000 records, 41 s of this agent), with ``keep="all"`` and ``keep="none"``, writing a log
 in a temporary directory unless ``--no-log``. The growth between the two lengths,
-scaled to an hour, is the memory per hour of sim time; then the longer ``none`` log is
-replayed (0 divergences expected) and the most recomputed outputs replay held at once
-is printed with its peak RSS.
+scaled to an hour, is the memory per hour of sim time. Then both ``none`` logs are read
+back, each step in a fresh subprocess: ``retriever.log.open`` alone, open and reading
+every step record and message value (what ``RunResult.steps()`` of a ``keep="none"`` run
+does), and ``retriever.replay`` (0 divergences expected; the most recomputed outputs it
+held at once is printed). Peak RSS should not grow with the log (docs/replay.md,
+"Memory"). ``--log-dir DIR`` keeps the logs there (``none3600.mcap`` after
+``--minutes 60``); ``--read`` measures those three on logs already written (the
+canonical agent's).
 """
 
 from __future__ import annotations
@@ -35,6 +41,13 @@ t0 = time.perf_counter()
 if what == "run":
     res = canonical.build().run(until=until, keep=keep, log=log, events=[(12.5, "teleop_event")])
     out = {"steps": sum(c["steps"] for c in res.counts.values())}
+elif what == "open":
+    import retriever.log as rlog
+    out = {"steps": rlog.open(log).step_count()}
+elif what == "read":
+    import retriever.log as rlog
+    r = rlog.open(log)
+    out = {"steps": sum(1 for _ in r.steps()), "messages": sum(1 for _ in r.messages())}
 else:
     rep = replay(log, canonical.build())
     out = {"steps": rep.steps, "divergences": len(rep.divergences), "held": rep.held_peak}
@@ -58,18 +71,41 @@ def child(what: str, until: float, keep: str, log: str) -> dict[str, float]:
     return out
 
 
+def read_back(logs: list[str]) -> None:
+    """Peak RSS of open, read-back and replay of each log, each in a fresh process."""
+    print(f"{'log':28} {'MB':>7} {'what':7} {'records':>9} {'s':>7} {'peak MB':>8}")
+    for log in logs:
+        size = os.path.getsize(log) / 1e6
+        for what in ("open", "read", "replay"):
+            r = child(what, 0.0, "", log)
+            n = r["steps"] + r.get("messages", 0)
+            extra = ""
+            if what == "replay":
+                extra = f"  {r['divergences']:.0f} divergences, held at most {r['held']:.0f}"
+            print(
+                f"{os.path.basename(log):28} {size:7.1f} {what:7} {n:>9.0f} {r['s']:>7.1f} "
+                f"{r['rss_mb']:>8.1f}{extra}"
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="the longer run (sim time)")
     ap.add_argument("--no-log", action="store_true", help="run without writing a log")
+    ap.add_argument("--read", nargs="+", metavar="LOG", help="only read back these logs")
+    ap.add_argument("--log-dir", help="write the logs here and keep them")
     args = ap.parse_args()
+    if args.read:
+        read_back(args.read)
+        return
     long_s = args.minutes * 60
     # the shorter run: long enough that a keep="none" run compacts several times
     short_s = min(max(long_s / 10, 120.0), long_s / 2)
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as tmp:
+        d = args.log_dir or tmp
+        os.makedirs(d, exist_ok=True)
         print(f"canonical agent, sim backend, {'no log' if args.no_log else 'with a log'}")
         print(f"{'keep':6} {'sim s':>7} {'steps':>8} {'run s':>7} {'peak MB':>8}   MB/hour")
-        last_log = ""
         for keep in ("all", "none"):
             peaks = []
             for until in (short_s, long_s):
@@ -83,15 +119,9 @@ def main() -> None:
                     f"{keep:6} {until:>7g} {r['steps']:>8.0f} {r['s']:>7.1f} "
                     f"{r['rss_mb']:>8.1f} {slope}"
                 )
-                last_log = log
-        if last_log:
-            r = child("replay", 0.0, "", last_log)
-            print(
-                f"replay of the {long_s:g} s keep='none' log: {r['steps']:.0f} steps, "
-                f"{r['divergences']:.0f} divergences, held at most {r['held']:.0f} "
-                f"recomputed outputs, peak {r['rss_mb']:.1f} MB (the reader's index of "
-                f"every record included), {r['s']:.1f} s"
-            )
+        if not args.no_log:
+            print("read back (fresh process each):")
+            read_back([os.path.join(d, f"none{until:g}.mcap") for until in (short_s, long_s)])
 
 
 if __name__ == "__main__":
