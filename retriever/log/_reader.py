@@ -1,9 +1,11 @@
 """Reading field logs: :func:`open` -> :class:`LogReader` (docs/design.md §7).
 
 :func:`open` reads the whole file once, checking it record by record with the ``mcap``
-package's record parsers, and keeps an index (tags, IDs and where each payload lies),
-not the payloads: values are decoded when asked for, so a log much larger than memory
-can be read.
+package's record parsers, and keeps a summary per chunk ("page": its records per flow,
+messages per stream, tag-key and seq ranges), not an entry per record. Reading re-reads
+the pages it needs: iterating merges them in tag order, a lookup by ID finds its page
+from the seq ranges, and only the last pages read are kept, so memory does not grow
+with the log (docs/replay.md, "Memory").
 
 Guarantees:
 
@@ -153,11 +155,12 @@ class LoggedMessage(Message):
         return f"LoggedMessage({self.id}, tag={self.tag}, t={self.event_time:.9f}{extra})"
 
 
-# Index entries. Payloads are located by (seg, start, end): seg >= 0 is a chunk number
-# and start/end are offsets in its uncompressed records; seg == -1 means file offsets;
-# seg == -2 means kept in memory (start indexes the inline list). Step records and the
-# values of small messages (their encoding, without the envelope) are kept, so reading
-# them never re-reads chunks full of camera frames.
+# Entries of a page read (_Collector with entries=True). Payloads are located by
+# (seg, start, end): seg >= 0 is a chunk number and start/end are offsets in its
+# uncompressed records; seg == -1 means file offsets (messages outside chunks); seg == -2
+# means kept with the page (start indexes its inline list). A page keeps its payloads of
+# up to _INLINE bytes and decoded step batches, so reading them never re-reads chunks
+# full of camera frames.
 # step:    (tag_key, flow, seg, start, end, row)    row -1: one record per MCAP message
 # (tag key, stream, seq, t_ns, wall, logged, seg, a, b, raw): raw when (seg, a, b) holds
 # the value's codec bytes alone rather than a version-1 envelope.
