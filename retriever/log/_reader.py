@@ -306,6 +306,9 @@ def _tag_key(tag: Any) -> int:
     return tag_key(t, m)
 
 
+_STEPS, _MESSAGES = 1, 2  # what a page is read for
+_WHAT = {"message": _MESSAGES, "messages": _MESSAGES, "step": _STEPS, "steps": _STEPS}
+_WHAT["steprows"] = _STEPS  # faults, drops and stats are kept by open()
 _LOOSE_PAGE = 4096  # messages outside chunks per page, at most...
 _LOOSE_BYTES = 4 << 20  # ...and bytes (then the page ends after the message)
 
@@ -378,6 +381,7 @@ class _Collector:
         skip: Collection[int] = (),
         data: Buffer | None = None,
         base: int = 0,
+        what: int = 0,
     ) -> None:
         self.kinds = kinds
         self.salvage = salvage
@@ -387,6 +391,7 @@ class _Collector:
         # (messages outside chunks, located by file offset)
         self.data = data
         self.base = base
+        self.what = what  # entries: of step records (_STEPS), of messages (_MESSAGES)
         self.messages: list[_Msg] = []
         self.steps: list[_Step] = []
         self.inline: list[bytes] = []
@@ -479,6 +484,8 @@ class _Collector:
         kind, topic = entry
         if kind is None:
             return
+        if self.entries and _WHAT.get(kind) != self.what:
+            return  # a page read for its steps or for its messages: the other kind waits
         if kind == "message":
             d, value = _envelope(payload)
             seq, t_ns, tag = d["seq"], d["t"], d["tag"]
@@ -504,8 +511,6 @@ class _Collector:
         if kind == "messages":
             self._message_batch(topic, log_time, payload, seg, a)
             return
-        if kind in ("fault", "drop", "stats") and self.entries:
-            return  # kept by open()
         d = _decode(payload)
         if kind == "step":
             flow = d["flow"]
@@ -1391,7 +1396,8 @@ class LogReader:
         self._pages = scan.pages
         self._n_steps = sum(p.n_steps for p in self._pages)
         self._n_msgs = sum(p.n_msgs for p in self._pages)
-        self._cache: OrderedDict[int, _Collector] = OrderedDict()  # page number -> page
+        # (page number, _STEPS or _MESSAGES) -> the page's entries of those
+        self._cache: OrderedDict[tuple[int, int], _Collector] = OrderedDict()
         self._cache_bytes = 0
         self._chunk_cache: OrderedDict[int, Buffer] = OrderedDict()  # for large values
         self._chunk_cache_bytes = 0
@@ -1462,7 +1468,7 @@ class LogReader:
             elif want is None or not want.isdisjoint(info.flows):  # partly inside: count
                 n += sum(
                     1
-                    for e in self._page(pno).steps
+                    for e in self._page(pno, _STEPS).steps
                     if (want is None or e[1] in want) and lo <= e[0] < hi
                 )
         return n
@@ -1480,7 +1486,7 @@ class LogReader:
                 firsts.append((max(lo, info.step_lo), pno))
 
         def entries(pno: int) -> tuple[_Collector, Sequence[_Step]]:
-            page = self._page(pno)
+            page = self._page(pno, _STEPS)
             ents: Sequence[_Step] = page.steps
             if lo > 0 or hi < _NO_KEY:
                 ents = ents[bisect.bisect_left(ents, (lo,)) : bisect.bisect_left(ents, (hi,))]
@@ -1509,7 +1515,7 @@ class LogReader:
                 firsts.append((info.msg_lo, pno))
 
         def entries(pno: int) -> tuple[_Collector, Sequence[_Msg]]:
-            page = self._page(pno)
+            page = self._page(pno, _MESSAGES)
             if stream is None or len(self._pages[pno].streams) == 1:
                 return page, page.messages
             return page, [e for e in page.messages if e[1] == stream]
@@ -1588,7 +1594,7 @@ class LogReader:
         """Version-1 step batches in the writer's layout, by (chunk, offset)."""
         out: set[tuple[int, int]] = set()
         for pno in range(len(self._pages)):
-            out |= self._page(pno).exact
+            out |= self._page(pno, _STEPS).exact
         return out
 
     # -- pages -----------------------------------------------------------------------
@@ -1617,11 +1623,12 @@ class LogReader:
             f"opened ({type(e).__name__}: {e})"
         )
 
-    def _page(self, pno: int) -> _Collector:
-        """Page ``pno`` parsed into index entries; the last few are kept."""
-        page = self._cache.get(pno)
+    def _page(self, pno: int, what: int) -> _Collector:
+        """Page ``pno``'s step records (``what`` = _STEPS) or messages (_MESSAGES)
+        parsed into index entries; the last few are kept."""
+        page = self._cache.get((pno, what))
         if page is not None:
-            self._cache.move_to_end(pno)
+            self._cache.move_to_end((pno, what))
             return page
         info = self._pages[pno]
         at = 0
@@ -1629,7 +1636,7 @@ class LogReader:
             if info.seg >= 0:
                 at = self._chunks[info.seg].record_offset
                 data = memoryview(self._chunk_data(info.seg))
-                page = _Collector(info.kinds, True, True, info.skip, data)
+                page = _Collector(info.kinds, True, True, info.skip, data, 0, what)
                 p, n = 0, len(data)
                 while p < n:
                     opcode, length = _HEAD.unpack_from(data, p)
@@ -1645,7 +1652,7 @@ class LogReader:
                 if self._closed:
                     raise ValueError("the LogReader is closed")
                 data = memoryview(self._src.read_at(at, end - at))
-                page = _Collector(info.kinds, True, True, info.skip, data, at)
+                page = _Collector(info.kinds, True, True, info.skip, data, at, what)
                 for pos, n in recs:
                     body = data[pos - at + 9 : pos - at + n]
                     ch, _seq, log_time, pub = _MSG_HEAD.unpack_from(body)
@@ -1660,7 +1667,7 @@ class LogReader:
             raise self._changed(at, e) from e
         page.finish()
         page.compact()
-        self._cache[pno] = page
+        self._cache[(pno, what)] = page
         self._cache_bytes += page.nbytes
         while self._cache_bytes > _CACHE_BYTES and len(self._cache) > 2:
             _, old = self._cache.popitem(last=False)
@@ -1709,7 +1716,7 @@ class LogReader:
         i = bisect.bisect_right(los, seq) - 1
         while i >= 0 and running[i] >= seq:
             if his[i] >= seq:
-                page = self._page(pnos[i])
+                page = self._page(pnos[i], _MESSAGES)
                 by_id = page.by_id
                 if by_id is None:
                     by_id = page.by_id = {(e[1], e[2]): e for e in page.messages}
