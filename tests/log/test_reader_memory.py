@@ -219,3 +219,28 @@ def test_a_reader_holds_a_summary_per_chunk_not_an_entry_per_record(
         assert sum(1 for _ in r.steps()) == r.step_count()
         # reading went through the pages, holding no more than the cache allows
         assert r._cache_bytes <= reader_mod._CACHE_BYTES + max(p.nbytes for p in r._cache.values())
+
+
+def test_a_split_log_reads_through_its_parts_page_by_page(
+    canonical: Any, tmp_path: Path, small_caches: None
+) -> None:
+    kept = canonical.build().run(until=6.0, events=[(2.5, "teleop_event")])
+    path = tmp_path / "split.mcap"
+    canonical.build().run(
+        until=6.0,
+        keep="none",
+        log=str(path),
+        log_split="1s",
+        log_options={"chunk_size": CHUNK},
+        events=[(2.5, "teleop_event")],
+    )
+    with rlog.open(path) as r:
+        assert len(r.parts) >= 5
+        assert list(r.steps()) == list(kept.steps())
+        want = sorted(kept.messages(), key=lambda m: (m.tag_key, m.stream, m.seq))
+        assert [m.id for m in r.messages(values=False)] == [m.id for m in want]
+        last = {m.stream: m for m in want}
+        for m in last.values():  # in the last part
+            assert r.message(m.id).tag == m.tag
+    rep = retriever.replay(str(path), canonical.build(), trust_log=True)
+    assert rep.ok and rep.steps > 0, rep.summary()
