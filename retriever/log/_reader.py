@@ -1635,7 +1635,7 @@ class LogReader:
         try:
             if info.seg >= 0:
                 at = self._chunks[info.seg].record_offset
-                data = memoryview(self._chunk_data(info.seg))
+                data = memoryview(self._cached_chunk(info.seg))
                 page = _Collector(info.kinds, True, True, info.skip, data, 0, what)
                 p, n = 0, len(data)
                 while p < n:
@@ -1681,6 +1681,11 @@ class LogReader:
             if self._closed:
                 raise ValueError("the LogReader is closed")
             return self._src.read_at(a, b - a)
+        return memoryview(self._cached_chunk(seg))[a:b]
+
+    def _cached_chunk(self, seg: int) -> Buffer:
+        """Chunk ``seg``'s records, through the chunk cache: a page read for its steps
+        and then for its messages, or for a large value, decompresses it once."""
         data = self._chunk_cache.get(seg)
         if data is None:
             data = self._chunk_data(seg)
@@ -1691,7 +1696,7 @@ class LogReader:
                 self._chunk_cache_bytes -= len(old)
         else:
             self._chunk_cache.move_to_end(seg)
-        return memoryview(data)[a:b]
+        return data
 
     def _lookup(self, stream: str, seq: int) -> tuple[_Collector, _Msg] | None:
         """The entry of message ``stream#seq`` and its page, or None."""
