@@ -655,6 +655,9 @@ class _Scan:
         self.channels: dict[int, Any] = {}
         self.kinds: dict[int, tuple[str | None, str]] = {}
         self.chunks: list[_Chunk] = []
+        # the last chunks checked, uncompressed: handed on to the reader's chunk cache
+        self.cache: OrderedDict[int, Buffer] = OrderedDict()
+        self.cache_bytes = 0
         self.expect_index: dict[int, list[tuple[int, int]]] = {}
         self.pages: list[_PageInfo] = []
         self.names: dict[str, str] = {}  # flow and stream names, one str object each
@@ -1062,6 +1065,10 @@ class _Scan:
 
     def _rollback(self, saved: tuple[Any, ...]) -> None:
         (nc, count, schemas, channels, kinds) = saved
+        for seg in range(nc, len(self.chunks)):
+            data = self.cache.pop(seg, None)
+            if data is not None:
+                self.cache_bytes -= len(data)
         del self.chunks[nc:]
         self.n_mcap_messages = count
         self.schemas, self.channels = schemas, channels
@@ -1111,6 +1118,11 @@ class _Scan:
         seg = len(self.chunks)
         self.chunks.append(chunk)
         col = _Collector(self.kinds, self.salvage, False)
+        self.cache[seg] = data
+        self.cache_bytes += len(data)
+        while self.cache_bytes > _CHUNK_CACHE_BYTES and len(self.cache) > 1:
+            _, old = self.cache.popitem(last=False)
+            self.cache_bytes -= len(old)
         expect: dict[int, list[tuple[int, int]]] = {}
         lo, hi = None, 0
         data = memoryview(data)
@@ -1301,7 +1313,7 @@ def _merge(scans: list[_Scan], sizes: list[int]) -> _Scan:
     m.metadata = dict(first.metadata)
     m.library = first.library
     m.truncated = any(s.truncated for s in scans)
-    m.chunks, m.pages = [], []
+    m.chunks, m.pages, m.cache, m.cache_bytes = [], [], OrderedDict(), 0
     m.faults, m.drops, m.stats, m.kinds = [], [], [], {}
     m.schemas, m.channels, m.loose, m.undeclared = {}, {}, [], {}
     m.damaged, m.size = [], sum(sizes)
@@ -1399,8 +1411,8 @@ class LogReader:
         # (page number, _STEPS or _MESSAGES) -> the page's entries of those
         self._cache: OrderedDict[tuple[int, int], _Collector] = OrderedDict()
         self._cache_bytes = 0
-        self._chunk_cache: OrderedDict[int, Buffer] = OrderedDict()  # for large values
-        self._chunk_cache_bytes = 0
+        self._chunk_cache: OrderedDict[int, Buffer] = scan.cache  # pages, large values
+        self._chunk_cache_bytes = scan.cache_bytes
         # stream -> (min seqs, max seqs, running max of max seqs, page numbers), by min seq
         self._seq_index: dict[str, tuple[list[int], list[int], list[int], list[int]]] = {}
         self._faults = [f for *_, f in sorted(scan.faults, key=lambda e: e[:2])]
