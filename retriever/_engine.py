@@ -384,6 +384,9 @@ class Engine:
         self.on_error = on_error
         self.writer = writer
         self._log_bound: Any = None  # the writer given this run's layout (_log_bind)
+        #: the writer whose ``record_next`` takes this run's next scalar or empty record
+        #: (set by :meth:`_log_step` once a record is logged with steps back to back)
+        self.log_next: Any = None
         self.emit_event = on_event
         self._measured_wall_start = wall_start
         self.supervisor = SafetySupervisor()
@@ -863,6 +866,9 @@ class Engine:
             w.record(rec, ws, values)
         except LogError as e:
             self._log_failed(w, rec, e)
+            return
+        if self._measured_wall_start is None:
+            self.log_next = w  # what record_next needs holds from here on (_PUBLISH)
 
     def write_step(self, rec: Raw) -> None:
         """Log the record just appended, not its messages (the caller logged them)."""
@@ -879,7 +885,7 @@ class Engine:
         at this record's tag (the actuators' safe action runs), and the run goes on
         without a log. The file holds everything up to the last complete chunk."""
         cause = w.take_error() or e
-        self.writer = None
+        self.writer = self.log_next = None
         self.supervisor.report(
             Fault("log", "log", key_tag(rec[2]), f"writing the log failed: {cause}", time_ns()),
             from_step=False,
@@ -896,6 +902,7 @@ class Engine:
             ],
         )
         self._log_bound = writer
+        self.log_next = None  # a writer bound anew is first given a record with record()
 
     # -- records kept in memory (run(keep=...), docs/design.md §7) ---------------------
     #: records between compactions of a run that does not keep everything

@@ -54,7 +54,10 @@ _PUBLISH = Template("""\
             emit(out_key, ev)
     rec = (index, tick, key, None, sels, out_rec, evs, detail, time_ns(), late)  # RawStep
     raw_append(rec)
-    if runner.writer is not None:  # read each time: a live backend attaches it late
+    w = runner.writer  # read each time: a live backend attaches it late
+    if w is not None and not (
+        w is runner.log_next and (out_rec is None or type(ret) in log_scalar) and w.record_next(rec)
+    ):
         runner._log_step(rec)
 """)
 
@@ -180,13 +183,14 @@ def _factory(
 
 
 def _namespace() -> dict[str, Any]:
-    from ._engine import _DROPPED, _PLAIN
+    from ._engine import _DROPPED, _PLAIN, _SCALAR_PACK
     from ._osclock import wall_ns
 
     return {
         "bisect_right": bisect_right,
         "ndarray": np.ndarray,
         "plain": _PLAIN,
+        "log_scalar": _SCALAR_PACK,
         "dropped": _DROPPED,
         "time_ns": wall_ns,
     }

@@ -29,10 +29,12 @@ thread: do not mutate them after logging.
 from __future__ import annotations
 
 import collections
+import functools
 import hashlib
 import importlib.metadata
 import json
 import math
+import operator
 import os
 import platform
 import re
@@ -74,10 +76,12 @@ _IN_VALUES = -2  # a message batch's size for a value in its values array
 SCALAR: Any = object()
 _NEVER = 1 << 256  # a tag key beyond any
 _MSG_BATCH_BYTES = 64 << 10  # a stream's message batch is written once its values reach this
+_RUN = 1024  # step records the writer thread takes off the queue at a time (< Engine.TAIL)
 
-# Queue item kinds (first tuple element).
-_MSG, _STEP, _REC, _FAULT, _DROP, _STATS = range(6)
-_STOP = object()
+# Queue items: a step record of LogWriter.record_next as it is (a RawStep tuple, whose
+# first element, the flow index, is >= 0), or a tuple whose first element is its kind:
+_MSG, _STEP, _REC, _FAULT, _DROP, _STATS, _FLUSH = range(-7, 0)
+_STOP = (-8,)  # close(): the last item
 
 
 def _io_now() -> float:
@@ -86,7 +90,10 @@ def _io_now() -> float:
     return monotonic_ns() / 1e9
 
 
+@functools.cache
 def _dist_version(name: str) -> str:
+    """An installed distribution's version (read once per process: reading package
+    metadata costs milliseconds, which a short logged run would feel)."""
     try:
         return importlib.metadata.version(name)
     except importlib.metadata.PackageNotFoundError:
@@ -134,6 +141,9 @@ class _FlushRequest:
 
     def __init__(self) -> None:
         self.done = threading.Event()
+
+
+_first = operator.itemgetter(0)
 
 
 _SIZES = {"b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12}
@@ -233,7 +243,12 @@ class _Sink:
         self._recs: list[tuple[Any, ...]] = []
         self._wss: list[int] = []
         self._hash_at: dict[int, Any] = {}  # pending row -> its output hashes, if stored
-        self._rec_batch = 1 if step_batch == 1 else 4 * step_batch
+        self._rec_batch = 1 if step_batch == 1 else 16 * step_batch
+        self._by_flow: collections.defaultdict[int, list[tuple[Any, ...]]] = (
+            collections.defaultdict(list)
+        )
+        self.taken = 0  # records of the last put_records() call done
+        self._wall_end = 0  # of the last record taken: record_next's wall start
         self._row_packer = msgpack.Packer(use_bin_type=True, default=self._row_default)
         self._dirty = False
         self.records = 0
@@ -478,9 +493,78 @@ class _Sink:
         assert self._split is not None
         self._split_key = (t0 + self._split[1]) << MICRO_BITS
 
+    def put_records(self, recs: list[tuple[Any, ...]]) -> None:
+        """Records of :meth:`LogWriter.record_next`, in order: what :meth:`_record` does
+        record by record (``values`` :data:`SCALAR` or none, the wall start the wall end
+        of the record before), a step batch at a time and column by column (list slices
+        of the streams) where it can; the file is the same either way. ``self.taken``
+        counts the records done, also when one raises."""
+        self.taken = 0
+        n = len(recs)
+        while self.taken < n:
+            i = self.taken
+            room = max(1, self._rec_batch - len(self._recs))
+            chunk = recs[i : i + room] if i or room < n else recs
+            if self._split_key != _NEVER or not self._columns(chunk):
+                record = self._record
+                for rec in chunk:
+                    self.taken += 1
+                    record(rec, self._wall_end, SCALAR if rec[5] is not None else ())
+                continue
+            self.taken += len(chunk)
+            if len(self._recs) >= self._rec_batch:
+                self._emit_records()
+                if self._split_due:
+                    self.rotate()
+
+    def _columns(self, chunk: list[tuple[Any, ...]]) -> bool:
+        """:meth:`put_records` of a chunk (no more than fills the step batch); False
+        (and nothing done) when :meth:`_record` must take it: a flow in it logs IDs
+        only (hashes), or an output is an int msgpack cannot write (past 64 bits)."""
+        by_flow = self._by_flow
+        by_flow.clear()
+        for r in chunk:
+            if r[5] is not None:
+                by_flow[r[0]].append(r)
+        flows = self._flows
+        cols = []
+        for f, rs in by_flow.items():
+            sidx, full, st = flows[f]
+            if not full:
+                return False
+            seqs = [r[5] for r in rs]
+            a, m = seqs[0], len(seqs)
+            if seqs[-1] - a == m - 1:  # consecutive (the usual case): slices
+                keys, ts, values = st.keys[a : a + m], st.ts[a : a + m], st.values[a : a + m]
+            else:
+                keys = [st.keys[i] for i in seqs]
+                ts = [st.ts[i] for i in seqs]
+                values = [st.values[i] for i in seqs]
+            if not _packable_scalars(values):
+                return False
+            cols.append((sidx, rs, seqs, keys, ts, values))
+        by_flow.clear()
+        self._wss.append(self._wall_end)
+        self._wss += [r[8] for r in chunk]
+        self._wall_end = self._wss.pop()
+        self._recs += chunk
+        for sidx, rs, seqs, keys, ts, values in cols:
+            c = self._cols[sidx]
+            if c is None:
+                c = self._cols[sidx] = _Columns()
+                self._col_order.append(sidx)
+            c.seq += seqs
+            c.key += keys
+            c.t += ts
+            c.wall += [r[8] for r in rs]
+            c.size += [_IN_VALUES] * len(seqs)
+            c.values += values
+        return True
+
     def _record(self, rec: tuple[Any, ...], wall_start: int, values: Any) -> None:
         if rec[2] >= self._split_key:
             self._split_at(rec[2])
+        self._wall_end = rec[8]
         self._recs.append(rec)
         self._wss.append(wall_start)
         outs = rec[5]
@@ -498,7 +582,7 @@ class _Sink:
                     if cols is None:
                         cols = self._cols[sidx] = _Columns()
                         self._col_order.append(sidx)
-                    cols.rows.append((outs, st.keys[outs], st.ts[outs], rec[8], _IN_VALUES))
+                    cols.add(outs, st.keys[outs], st.ts[outs], rec[8], _IN_VALUES)
                     cols.values.append(v)
                     if len(self._recs) >= self._rec_batch:
                         self._emit_records()
@@ -544,7 +628,7 @@ class _Sink:
         value = st.values[i]
         t = type(value)
         if full and data is not None:
-            cols.rows.append((i, st.keys[i], st.ts[i], wall, len(data)))
+            cols.add(i, st.keys[i], st.ts[i], wall, len(data))
             cols.data.append(data)
             cols.nbytes += len(data)
             if cols.nbytes >= _MSG_BATCH_BYTES:
@@ -552,7 +636,7 @@ class _Sink:
             if t in _SCALARS or not (t is np.ndarray or isinstance(value, np.generic)):
                 return None  # hash_value hashes the codec bytes, which the log holds
             return bytes.fromhex(_codec.hash_value(value))
-        cols.rows.append((i, st.keys[i], st.ts[i], wall, -1))
+        cols.add(i, st.keys[i], st.ts[i], wall, -1)
         if data is not None and (
             t in _SCALARS or not (t is np.ndarray or isinstance(value, np.generic))
         ):
@@ -565,7 +649,7 @@ class _Sink:
             return
         self._cols[sidx] = None
         self._col_order.remove(sidx)
-        seq, key, t, wall, size = zip(*cols.rows, strict=True)
+        seq, key, t, wall, size = cols.seq, cols.key, cols.t, cols.wall, cols.size
         p = self._packer
         data = b"".join(
             (
@@ -672,7 +756,7 @@ class _Sink:
 
     def pending(self) -> int:
         """Records taken but not yet in a batch written to the file."""
-        msgs = sum(len(c.rows) for c in self._cols if c is not None)
+        msgs = sum(len(c.seq) for c in self._cols if c is not None)
         return len(self._recs) + len(self._rows) + msgs
 
     def _row_packable(self, rec: tuple[Any, ...], hashes: Any) -> bool:
@@ -744,17 +828,44 @@ class _Sink:
 
 
 class _Columns:
-    """The pending messages of one stream (a version-2 message batch): rows of (seq,
-    tag key, t_ns, wall_ns, size: bytes in ``data``, -1 not logged, -2 in ``values``),
+    """The pending messages of one stream (a version-2 message batch), as columns: seq,
+    tag key, t_ns, wall_ns, size (bytes in ``data``, -1 not logged, -2 in ``values``);
     the scalar values and the other values' codec bytes."""
 
-    __slots__ = ("data", "nbytes", "rows", "values")
+    __slots__ = ("data", "key", "nbytes", "seq", "size", "t", "values", "wall")
 
     def __init__(self) -> None:
-        self.rows: list[tuple[int, int, int, int, int]] = []
+        self.seq: list[int] = []
+        self.key: list[int] = []
+        self.t: list[int] = []
+        self.wall: list[int] = []
+        self.size: list[int] = []
         self.values: list[Any] = []  # scalars written as themselves (size _IN_VALUES)
         self.data: list[bytes] = []
         self.nbytes = 0
+
+    def add(self, seq: int, key: int, t: int, wall: int, size: int) -> None:
+        self.seq.append(seq)
+        self.key.append(key)
+        self.t.append(t)
+        self.wall.append(wall)
+        self.size.append(size)
+
+
+def _packable_scalars(values: list[Any]) -> bool:
+    """Whether msgpack writes every one of these scalars (no int past 64 bits)."""
+    try:  # numbers (the usual case): two passes in C
+        return _INT_MIN <= min(values) and max(values) <= _UINT_MAX
+    except TypeError:  # strings, None, a mix
+        pass
+    return not any(type(v) is int and not _INT_MIN <= v <= _UINT_MAX for v in values)
+
+
+# Integer columns are little-endian 64-bit values. Where the machine's own ``long`` is
+# just that, struct packs them with its native codes: ~4x faster for large ints (wall
+# times, tag keys) than the standard-size codes, which go through _PyLong_AsByteArray.
+_NATIVE = sys.byteorder == "little" and struct.calcsize("L") == 8
+_CODE = {"Q": "L", "q": "l"} if _NATIVE else {"Q": "<Q", "q": "<q"}
 
 
 def _ints(p: Any, col: Sequence[Any], code: str) -> bytes:
@@ -762,8 +873,8 @@ def _ints(p: Any, col: Sequence[Any], code: str) -> bytes:
     ``"Q"`` unsigned, ``"q"`` signed), or as a msgpack array of the values when one does
     not fit (None, a list, a larger int)."""
     try:
-        data = struct.pack(f"<{len(col)}{code}", *col)
-    except (struct.error, TypeError):
+        data = struct.pack(f"{len(col)}{_CODE[code]}", *col)
+    except (struct.error, TypeError, OverflowError):
         return bytes(p.pack(col))
     return bytes(p.pack(data))
 
@@ -772,8 +883,8 @@ def _keys(p: Any, col: Sequence[int]) -> bytes:
     """A column of tag keys: bytes of uint64 keys, or (a tag time past 2**44 ns, about
     4.9 hours, makes keys wider than 64 bits) a msgpack array of ``[t_ns, m]`` pairs."""
     try:
-        data = struct.pack(f"<{len(col)}Q", *col)
-    except struct.error:
+        data = struct.pack(f"{len(col)}{_CODE['Q']}", *col)
+    except (struct.error, OverflowError):
         return bytes(p.pack([[k >> MICRO_BITS, k & MICRO_MAX] for k in col]))
     return bytes(p.pack(data))
 
@@ -789,6 +900,8 @@ def _values_size(values: tuple[bytes | None, ...]) -> int:
 def _size(item: Any) -> int:
     """Bytes of message values in a queue item (what ``max_pending_bytes`` counts)."""
     kind = item[0]
+    if kind >= 0:
+        return 0  # a record of record_next (its one output, if any, is a scalar)
     if kind == _MSG:
         return len(item[6]) if item[6] is not None else 0
     if kind == _REC:
@@ -798,6 +911,8 @@ def _size(item: Any) -> int:
 
 def _count(item: tuple[Any, ...]) -> int:
     """Records in a queue item: a step record brings the messages it output."""
+    if item[0] >= 0:
+        return 1 if item[5] is None else 2  # a record of record_next
     if item[0] != _REC:
         return 1
     values = item[3]
@@ -845,6 +960,7 @@ class _Core:
         self.waiters = 0
         self.backpressure_waits = 0
         self.max_depth = 0
+        self.inflight = 0  # step records taken off the queue, not yet written (drain)
         self.deadline = _io_now() + flush_interval
         self.thread: threading.Thread | None = None
         if background:
@@ -906,7 +1022,7 @@ class _Core:
         req = _FlushRequest()
         with self.cond:
             self.check()
-            self.q.append(req)
+            self.q.append((_FLUSH, req))
         self.wake.set()
         thread = self.thread
         while not req.done.wait(0.5):
@@ -925,7 +1041,7 @@ class _Core:
                 "file_bytes": s.file_bytes,
                 "flushes": s.flushes,
                 "dropped": self.dropped,
-                "queue_depth": len(self.q),
+                "queue_depth": len(self.q) + self.inflight,
                 "max_queue_depth": self.max_depth,
                 "pending_bytes": self.pending,
                 "backpressure_waits": self.backpressure_waits,
@@ -1009,38 +1125,74 @@ class _Core:
                 self.do_flush()
 
     def drain(self) -> bool:
-        """Write everything queued; True when the stop marker was reached."""
+        """Write everything queued; True when the stop marker was reached.
+
+        Items come off the queue :data:`_RUN` at a time; a run of ``record_next``
+        records goes to the sink at once (``_Sink.put_records``). Taken items count in
+        ``queue_depth`` until written (``inflight``), which the engine's compaction
+        reads to keep their messages."""
         q = self.q
         depth = len(q) - self.closed  # not counting the stop marker
         if depth > self.max_depth:
             self.max_depth = depth
-        n = 0
         popleft = q.popleft
+        while q:
+            k = min(len(q), _RUN)
+            self.inflight = k
+            items = [popleft() for _ in range(k)]
+            if self.error is None and min(map(_first, items)) >= 0:
+                self._records(items)  # the sim's common case: records only
+            elif self._items(items):
+                self.inflight = 0
+                return True
+            self.inflight = 0
+            if _io_now() >= self.deadline:
+                self.do_flush()  # a long backlog still gets flushed on time
+        return False
+
+    def _items(self, items: list[tuple[Any, ...]]) -> bool:
+        """Queue items one by one (runs of ``record_next`` records at once); True at
+        the stop marker (the items after it go back to the queue)."""
         record = self.sink._record
-        while True:
-            try:
-                item = popleft()
-            except IndexError:
-                return False
-            n += 1
-            if type(item) is tuple and item[0] == _REC and self.error is None:
-                try:  # the common case, without process()'s indirection
+        run: list[tuple[Any, ...]] = []
+        for j, item in enumerate(items):
+            kind = item[0]
+            if kind >= 0 and self.error is None:
+                run.append(item)
+                continue
+            if run:
+                self._records(run)
+                run = []
+            if kind == _REC and self.error is None:
+                try:  # the common case of record(), without process()'s indirection
                     record(item[1], item[2], item[3])
                 except Exception as e:
                     self.lost(e)
                 if item[4] >= _BIG:
                     self._release(item)
             elif item is _STOP:
+                self.q.extendleft(reversed(items[j + 1 :]))
                 return True
-            elif type(item) is _FlushRequest:
+            elif kind == _FLUSH:
                 self.do_flush()
-                item.done.set()
-                continue
+                item[1].done.set()
             else:
                 self.process(item)
                 self._release(item)
-            if not n & 511 and _io_now() >= self.deadline:
-                self.do_flush()  # a long backlog still gets flushed on time
+        if run:
+            self._records(run)
+        return False
+
+    def _records(self, run: list[tuple[Any, ...]]) -> None:
+        """A run of records to the sink; after a failure the rest count as dropped
+        (and the error stays for the caller)."""
+        sink = self.sink
+        try:
+            sink.put_records(run)
+        except Exception as e:
+            self.lost(e)
+            for item in run[sink.taken :]:
+                self.dropped += _count(item)
 
     def close(self) -> None:
         with self.cond:
@@ -1288,6 +1440,19 @@ class LogWriter:
                 core.check()
             return
         core.submit((_REC, rec, wall_start, values, size), size)
+
+    def record_next(self, rec: tuple[Any, ...]) -> bool:
+        """:meth:`record` of a record that outputs nothing or one value whose type is
+        int, float, str, bool or None (``values`` :data:`SCALAR` or ``()``), and whose
+        wall start is the wall end of the record logged before it (steps run back to
+        back, every record logged): the sim's hot path. Returns False, logging nothing,
+        when the writer cannot take it this way (no writer thread, a failure, closed):
+        then call :meth:`record`, which raises what there is to raise."""
+        core = self._core
+        if core.thread is None or core.error is not None or core.closed:
+            return False
+        core.q.append(rec)  # close() marks closed before its stop marker (see record)
+        return True
 
     def step(self, rec: StepRecord) -> None:
         """Log one step record on ``/retriever/steps`` (log time = its tag time)."""
