@@ -880,6 +880,31 @@ class Engine:
         except LogError as e:
             self._log_failed(w, rec, e)
 
+    def log_message(self, stream: Stream, i: int, wall_ns: int, *, full: bool) -> None:
+        """Log message ``i`` of ``stream`` apart from the record of the step that output
+        it (a realtime process's outputs; :meth:`write_step` logs the record after);
+        a write failure is the run's ``log`` fault, as in :meth:`_log_step`."""
+        w = self.writer
+        if w is None:
+            return
+        try:
+            w.message(stream.message(i), wall_ns, full=full)
+        except LogError as e:
+            self._log_failed(w, (None, None, stream.keys[i]), e)
+
+    def close_log(self) -> None:
+        """Close the run's log: what is queued, the summary, the footer. A failure (a
+        disk that filled up at the end) is the run's ``log`` fault at its last record's
+        tag, like one during the run; the file then reads like a crashed log
+        (``retriever log recover`` completes it)."""
+        w = self.writer
+        if w is None:
+            return
+        try:
+            w.close()
+        except LogError as e:
+            self._log_failed(w, self.raw[-1] if self.raw else (None, None, 0), e)
+
     def _log_failed(self, w: Any, rec: Raw, e: LogError) -> None:
         """The log cannot be written (a full disk, an I/O error): a ``log`` safety fault
         at this record's tag (the actuators' safe action runs), and the run goes on
@@ -1031,12 +1056,8 @@ class Engine:
         return Trace(self.rt_list, self.raw, self.streams, self.start_wall, self.keep_n)
 
     def result(self, backend: str = "sim") -> RunResult:
-        w = self.writer
-        if w is not None and self.raw:  # a write error now is a fault of this run too
-            try:
-                w.flush()
-            except LogError as e:
-                self._log_failed(w, self.raw[-1], e)
+        if self.writer is not None:  # a write error now is a fault of this run too
+            self.close_log()
         trace = self.trace()
         return RunResult(
             ir=self.ir,

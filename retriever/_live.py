@@ -584,6 +584,7 @@ class LiveRunner:
 
     def result(self) -> RunResult:
         eng = self.engine
+        eng.close_log()  # a write failure at the end is a fault of this run too
         trace = eng.trace()
         raw = sorted(eng.raw, key=lambda r: (r[R.key], r[R.flow]))  # tag order, ties by name
         trace.raw = raw

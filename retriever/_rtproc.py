@@ -296,8 +296,8 @@ class ProcessFlow:
             for ev in events or ():
                 live.on_event(out_key, ev)
             if eng.writer is not None:
-                for s, i in pairs:
-                    eng.writer.message(s.message(i), wall_ns(), full=rt.log_full)
+                for s, i in pairs:  # a write failure: the run's log fault (and no log)
+                    eng.log_message(s, i, wall_ns(), full=rt.log_full)
         rt.ticks = tick + 1
         if skipped is not None:
             rt.skipped += 1

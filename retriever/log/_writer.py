@@ -76,7 +76,7 @@ _IN_VALUES = -2  # a message batch's size for a value in its values array
 SCALAR: Any = object()
 _NEVER = 1 << 256  # a tag key beyond any
 _MSG_BATCH_BYTES = 64 << 10  # a stream's message batch is written once its values reach this
-_RUN = 1024  # step records the writer thread takes off the queue at a time (< Engine.TAIL)
+_RUN = 256  # step records the writer thread takes off the queue at a time (< Engine.TAIL)
 
 # Queue items: a step record of LogWriter.record_next as it is (a RawStep tuple, whose
 # first element, the flow index, is >= 0), or a tuple whose first element is its kind:
@@ -144,6 +144,7 @@ class _FlushRequest:
 
 
 _first = operator.itemgetter(0)
+_third = operator.itemgetter(2)
 
 
 _SIZES = {"b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12}
@@ -243,7 +244,7 @@ class _Sink:
         self._recs: list[tuple[Any, ...]] = []
         self._wss: list[int] = []
         self._hash_at: dict[int, Any] = {}  # pending row -> its output hashes, if stored
-        self._rec_batch = 1 if step_batch == 1 else 16 * step_batch
+        self._rec_batch = 1 if step_batch == 1 else 4 * step_batch
         self._by_flow: collections.defaultdict[int, list[tuple[Any, ...]]] = (
             collections.defaultdict(list)
         )
@@ -720,7 +721,7 @@ class _Sink:
                 dropped=len(recs) if all(ok) else ok.count(False),
             ) from e
         data = self._layout + body
-        log_time = min(r[2] for r in recs) >> MICRO_BITS
+        log_time = min(map(_third, recs)) >> MICRO_BITS  # the earliest tag
         wall = min(wss)
         seq = self._batches
         try:
@@ -974,12 +975,16 @@ class _Core:
     def check(self) -> None:
         if self.error is not None and not self.error_taken:
             raise LogError(f"writing the log failed: {self.error}") from self.error
-        if self.closed:
+        if self.closed and not self.error_taken:
             raise ValueError("the LogWriter is closed")
 
     def submit(self, item: tuple[Any, ...], size: int) -> None:
         if self.error is not None or self.closed:
             self.check()
+            if self.closed:  # failed, the owner took the error (take_error): dropped
+                with self.lock:
+                    self.dropped += _count(item)
+                return
         if self.thread is None:
             with self.cond:
                 self.check()
