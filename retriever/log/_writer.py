@@ -76,7 +76,7 @@ _IN_VALUES = -2  # a message batch's size for a value in its values array
 SCALAR: Any = object()
 _NEVER = 1 << 256  # a tag key beyond any
 _MSG_BATCH_BYTES = 64 << 10  # a stream's message batch is written once its values reach this
-_RUN = 256  # step records the writer thread takes off the queue at a time (< Engine.TAIL)
+_RUN = 1024  # queue items the writer thread takes at a time (counted in queue_depth)
 
 # Queue items: a step record of LogWriter.record_next as it is (a RawStep tuple, whose
 # first element, the flow index, is >= 0), or a tuple whose first element is its kind:
@@ -244,7 +244,11 @@ class _Sink:
         self._recs: list[tuple[Any, ...]] = []
         self._wss: list[int] = []
         self._hash_at: dict[int, Any] = {}  # pending row -> its output hashes, if stored
-        self._rec_batch = 1 if step_batch == 1 else 4 * step_batch
+        # Rows per version-2 step batch: 16 * step_batch (1024 by default: each batch
+        # costs ~7 mcap messages, one per stream with messages in it), 4 * step_batch
+        # when the log is split by size (a part overshoots by up to a batch).
+        per = 4 if split is not None and split[0] == "bytes" else 16
+        self._rec_batch = 1 if step_batch == 1 else per * step_batch
         self._by_flow: collections.defaultdict[int, list[tuple[Any, ...]]] = (
             collections.defaultdict(list)
         )
