@@ -532,11 +532,11 @@ class _Sink:
             if r[5] is not None:
                 by_flow[r[0]].append(r)
         flows = self._flows
-        cols = []
+        cols: list[tuple[int, list[Any], list[int], list[int], list[int], list[Any]]] = []
         for f, rs in by_flow.items():
             sidx, full, st = flows[f]
-            if not full:
-                return False
+            if not full or sidx is None:
+                return False  # IDs only (hashes per message), or no "out" stream
             seqs = [r[5] for r in rs]
             a, m = seqs[0], len(seqs)
             if seqs[-1] - a == m - 1:  # consecutive (the usual case): slices
@@ -860,7 +860,7 @@ class _Columns:
 def _packable_scalars(values: list[Any]) -> bool:
     """Whether msgpack writes every one of these scalars (no int past 64 bits)."""
     try:  # numbers (the usual case): two passes in C
-        return _INT_MIN <= min(values) and max(values) <= _UINT_MAX
+        return min(values) >= _INT_MIN and max(values) <= _UINT_MAX
     except TypeError:  # strings, None, a mix
         pass
     return not any(type(v) is int and not _INT_MIN <= v <= _UINT_MAX for v in values)
@@ -1259,8 +1259,9 @@ class LogWriter:
     - ``chunk_size``: bytes per MCAP chunk before it is closed early (default 1 MiB).
     - ``step_batch``: step records per MCAP message on ``/retriever/steps`` (default 64:
       mcap-python costs ~5 µs per message, which a 1 kHz controller would feel; ``1``
-      writes one ``StepRecord.to_dict()`` per message). :meth:`record` batches four
-      times as many rows (256 by default; 1 with ``step_batch=1``).
+      writes one ``StepRecord.to_dict()`` per message). :meth:`record` batches 16
+      times as many rows (1024 by default; 4 times with ``split`` by size; 1 with
+      ``step_batch=1``).
     - ``max_pending_bytes``: backpressure bound for bulk message values waiting for the
       writer thread (default 256 MiB; ``None``: unbounded).
     - ``fsync``: also ``os.fsync`` a regular file at each flush (power-loss safety).
