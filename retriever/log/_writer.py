@@ -145,6 +145,8 @@ class _FlushRequest:
 
 _first = operator.itemgetter(0)
 _third = operator.itemgetter(2)
+_sixth = operator.itemgetter(5)  # a record's outs
+_ninth = operator.itemgetter(8)  # a record's wall end
 
 
 _SIZES = {"b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12}
@@ -537,7 +539,7 @@ class _Sink:
             sidx, full, st = flows[f]
             if not full or sidx is None:
                 return False  # IDs only (hashes per message), or no "out" stream
-            seqs = [r[5] for r in rs]
+            seqs = list(map(_sixth, rs))
             a, m = seqs[0], len(seqs)
             if seqs[-1] - a == m - 1:  # consecutive (the usual case): slices
                 keys, ts, values = st.keys[a : a + m], st.ts[a : a + m], st.values[a : a + m]
@@ -549,9 +551,10 @@ class _Sink:
                 return False
             cols.append((sidx, rs, seqs, keys, ts, values))
         by_flow.clear()
-        self._wss.append(self._wall_end)
-        self._wss += [r[8] for r in chunk]
-        self._wall_end = self._wss.pop()
+        wss = self._wss
+        wss.append(self._wall_end)
+        wss += map(_ninth, chunk)
+        self._wall_end = wss.pop()
         self._recs += chunk
         for sidx, rs, seqs, keys, ts, values in cols:
             c = self._cols[sidx]
@@ -561,7 +564,7 @@ class _Sink:
             c.seq += seqs
             c.key += keys
             c.t += ts
-            c.wall += [r[8] for r in rs]
+            c.wall += map(_ninth, rs)
             c.size += [_IN_VALUES] * len(seqs)
             c.values += values
         return True
@@ -973,6 +976,9 @@ class _Core:
                 target=self.run, name="retriever-log-writer", daemon=True
             )
             self.thread.start()
+        #: record_next's one test: a writer thread, no error, not closed (cleared by
+        #: fail() and close() before anything else sees the change)
+        self.taking = background
 
     # -- caller side ---------------------------------------------------------------
 
@@ -1061,6 +1067,7 @@ class _Core:
 
     def fail(self, e: BaseException, *, io: bool) -> None:
         with self.cond:
+            self.taking = False
             if self.error is None:
                 self.error = e
             if io and not self.io_broken:
@@ -1207,6 +1214,7 @@ class _Core:
         with self.cond:
             if self.closed:
                 return
+            self.taking = False
             self.closed = True
             self.cond.notify_all()  # producers waiting on backpressure see it
         try:
@@ -1459,9 +1467,9 @@ class LogWriter:
         when the writer cannot take it this way (no writer thread, a failure, closed):
         then call :meth:`record`, which raises what there is to raise."""
         core = self._core
-        if core.thread is None or core.error is not None or core.closed:
+        if not core.taking:
             return False
-        core.q.append(rec)  # close() marks closed before its stop marker (see record)
+        core.q.append(rec)  # close() clears taking before its stop marker (see record)
         return True
 
     def step(self, rec: StepRecord) -> None:
