@@ -1,6 +1,7 @@
 """Sim backend throughput vs a plain heap dispatcher (docs/design.md §9).
 
     python benchmarks/bench_sim.py [--seconds 20] [--repeat 5]
+    python benchmarks/bench_sim.py --only sim+mcap --seconds 4 --repeat 1   # one run
 
 All run the same 6-flow multi-rate graph (2 inputs per flow, cheap steps) in the same
 process, interleaved, and the best of ``--repeat`` runs is reported. The baseline is
@@ -12,6 +13,16 @@ and the log writer's thread shares the CPU with the run). The targets are on wal
 time; the ``cpu`` ratios beside them (process CPU time: every thread of this process,
 the log writer's included) are what to read on a shared, loaded machine, where wall
 time also counts the time other processes held the CPU.
+
+Instructions per step, which a loaded machine does not change (docs/log-format.md
+quotes them): run one configuration under callgrind for two lengths and divide the
+difference by the difference in steps (1880 per simulated second), e.g.
+
+    PYTHONHASHSEED=0 setarch -R valgrind --tool=callgrind --separate-threads=yes \
+        python benchmarks/bench_sim.py --only sim+mcap --seconds 4 --repeat 1
+
+and the same with ``--seconds 1``; ``--separate-threads=yes`` splits the run's
+thread from the log writer's.
 """
 
 from __future__ import annotations
@@ -79,7 +90,7 @@ def sim(seconds: float) -> tuple[int, float, float]:
     c0, t0 = time.process_time(), time.perf_counter()
     res = pipe.run(until=seconds)
     dt, dc = time.perf_counter() - t0, time.process_time() - c0
-    return len(list(res.steps())), dt, dc
+    return sum(c["steps"] for c in res.counts.values()), dt, dc
 
 
 def sim_log(seconds: float) -> tuple[int, float, float]:
@@ -88,7 +99,7 @@ def sim_log(seconds: float) -> tuple[int, float, float]:
         c0, t0 = time.process_time(), time.perf_counter()
         res = pipe.run(until=seconds, log=os.path.join(d, "run.mcap"))
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
-    return len(list(res.steps())), dt, dc
+    return sum(c["steps"] for c in res.counts.values()), dt, dc
 
 
 RUNS = (("baseline", baseline), ("sim", sim), ("sim+mcap", sim_log))
@@ -99,7 +110,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="sim time per run")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument(
+        "--only", choices=[name for name, _ in RUNS], help="run one configuration (callgrind)"
+    )
     args = ap.parse_args()
+    if args.only is not None:
+        fn = dict(RUNS)[args.only]
+        for _ in range(args.repeat):
+            n, dt, dc = fn(args.seconds)
+            print(f"{args.only}: {n} steps, {dt * 1e3:.1f} ms wall, {dc * 1e3:.1f} ms cpu")
+        return
     best = dict.fromkeys((name for name, _ in RUNS), 0.0)
     best_cpu = dict.fromkeys((name for name, _ in RUNS), 0.0)
     steps: dict[str, int] = {}

@@ -865,7 +865,7 @@ class Engine:
         try:
             w.record(rec, ws, values)
         except LogError as e:
-            self._log_failed(w, rec, e)
+            self._log_failed(w, rec[2], e)
             return
         if self._measured_wall_start is None:
             self.log_next = w  # what record_next needs holds from here on (_PUBLISH)
@@ -878,7 +878,7 @@ class Engine:
         try:
             w.record(rec, self._wall_start(), None)
         except LogError as e:
-            self._log_failed(w, rec, e)
+            self._log_failed(w, rec[2], e)
 
     def log_message(self, stream: Stream, i: int, wall_ns: int, *, full: bool) -> None:
         """Log message ``i`` of ``stream`` apart from the record of the step that output
@@ -890,7 +890,7 @@ class Engine:
         try:
             w.message(stream.message(i), wall_ns, full=full)
         except LogError as e:
-            self._log_failed(w, (None, None, stream.keys[i]), e)
+            self._log_failed(w, stream.keys[i], e)
 
     def close_log(self) -> None:
         """Close the run's log: what is queued, the summary, the footer. A failure (a
@@ -903,16 +903,17 @@ class Engine:
         try:
             w.close()
         except LogError as e:
-            self._log_failed(w, self.raw[-1] if self.raw else (None, None, 0), e)
+            self._log_failed(w, self.raw[-1][R.key] if self.raw else 0, e)
 
-    def _log_failed(self, w: Any, rec: Raw, e: LogError) -> None:
+    def _log_failed(self, w: Any, key: int, e: LogError) -> None:
         """The log cannot be written (a full disk, an I/O error): a ``log`` safety fault
-        at this record's tag (the actuators' safe action runs), and the run goes on
-        without a log. The file holds everything up to the last complete chunk."""
+        at tag key ``key`` (the record or message being logged; the actuators' safe
+        action runs), and the run goes on without a log. The file holds everything up
+        to the last complete chunk."""
         cause = w.take_error() or e
         self.writer = self.log_next = None
         self.supervisor.report(
-            Fault("log", "log", key_tag(rec[2]), f"writing the log failed: {cause}", time_ns()),
+            Fault("log", "log", key_tag(key), f"writing the log failed: {cause}", time_ns()),
             from_step=False,
         )
 
