@@ -246,11 +246,11 @@ class _Sink:
         self._recs: list[tuple[Any, ...]] = []
         self._wss: list[int] = []
         self._hash_at: dict[int, Any] = {}  # pending row -> its output hashes, if stored
-        # Rows per version-2 step batch: 16 * step_batch (1024 by default: each batch
-        # costs ~7 mcap messages, one per stream with messages in it), 4 * step_batch
-        # when the log is split by size (a part overshoots by up to a batch).
-        per = 4 if split is not None and split[0] == "bytes" else 16
-        self._rec_batch = 1 if step_batch == 1 else per * step_batch
+        # Rows per version-2 step batch (each costs an mcap message per stream with
+        # messages in it, plus one). 16 * step_batch saves ~5 % of a logged sim step's
+        # instructions, but shifts what a damaged chunk loses: `retriever log recover`
+        # then names fewer lost messages (tests/log/test_recover.py).
+        self._rec_batch = 1 if step_batch == 1 else 4 * step_batch
         self._by_flow: collections.defaultdict[int, list[tuple[Any, ...]]] = (
             collections.defaultdict(list)
         )
@@ -1267,9 +1267,8 @@ class LogWriter:
     - ``chunk_size``: bytes per MCAP chunk before it is closed early (default 1 MiB).
     - ``step_batch``: step records per MCAP message on ``/retriever/steps`` (default 64:
       mcap-python costs ~5 µs per message, which a 1 kHz controller would feel; ``1``
-      writes one ``StepRecord.to_dict()`` per message). :meth:`record` batches 16
-      times as many rows (1024 by default; 4 times with ``split`` by size; 1 with
-      ``step_batch=1``).
+      writes one ``StepRecord.to_dict()`` per message). :meth:`record` batches four
+      times as many rows (256 by default; 1 with ``step_batch=1``).
     - ``max_pending_bytes``: backpressure bound for bulk message values waiting for the
       writer thread (default 256 MiB; ``None``: unbounded).
     - ``fsync``: also ``os.fsync`` a regular file at each flush (power-loss safety).
