@@ -970,15 +970,15 @@ class _Core:
         self.max_depth = 0
         self.inflight = 0  # step records taken off the queue, not yet written (drain)
         self.deadline = _io_now() + flush_interval
+        #: record_next's one test: a writer thread, no error, not closed (cleared by
+        #: fail() and close() before anything else sees the change)
+        self.taking = background
         self.thread: threading.Thread | None = None
         if background:
             self.thread = threading.Thread(
                 target=self.run, name="retriever-log-writer", daemon=True
             )
             self.thread.start()
-        #: record_next's one test: a writer thread, no error, not closed (cleared by
-        #: fail() and close() before anything else sees the change)
-        self.taking = background
 
     # -- caller side ---------------------------------------------------------------
 
