@@ -32,6 +32,7 @@ import collections
 import functools
 import hashlib
 import importlib.metadata
+import itertools
 import json
 import math
 import operator
@@ -144,6 +145,7 @@ class _FlushRequest:
 
 
 _first = operator.itemgetter(0)
+_popleft = collections.deque.popleft
 _third = operator.itemgetter(2)
 _sixth = operator.itemgetter(5)  # a record's outs
 _ninth = operator.itemgetter(8)  # a record's wall end
@@ -1151,11 +1153,10 @@ class _Core:
         depth = len(q) - self.closed  # not counting the stop marker
         if depth > self.max_depth:
             self.max_depth = depth
-        popleft = q.popleft
         while q:
             k = min(len(q), _RUN)
             self.inflight = k
-            items = [popleft() for _ in range(k)]
+            items = list(map(_popleft, itertools.repeat(q, k)))  # a C loop of k pops
             if self.error is None and min(map(_first, items)) >= 0:
                 self._records(items)  # the sim's common case: records only
             elif self._items(items):
