@@ -7,10 +7,12 @@ from __future__ import annotations
 import io
 from typing import Any
 
+import numpy as np
 import pytest
 
 import retriever
 import retriever.log as rlog
+from retriever import Flow, Latest, Pipeline, Rate, Source
 from retriever._codec import encode, hash_value
 
 
@@ -148,3 +150,55 @@ def test_an_int_past_64_bits_stops_both_the_same_way():
     assert fast == slow
     steps = list(rlog.open(io.BytesIO(fast)).steps())
     assert len(steps) == 4004  # every record before the bad one
+
+
+class _Mixed(Source):
+    """Outputs of every kind the sim logs: scalars (record_next), now and then a list or
+    an array (record), and sometimes nothing."""
+
+    def step(self, inp: Any) -> Any:
+        k = self.tick
+        if k % 11 == 5:
+            return [k, "x"]
+        if k % 13 == 6:
+            return np.full(3, k, np.int64)
+        return (k, k * 0.25, f"v{k}", k % 2 == 0, None)[k % 5]
+
+
+class _Sum(Flow):
+    def step(self, inp: Any) -> int:
+        (x,) = inp
+        return x if type(x) is int else -1
+
+
+def test_a_sim_log_of_mixed_outputs_reads_back_as_the_run(tmp_path, monkeypatch):
+    taken = []
+    record_next = rlog.LogWriter.record_next
+
+    def counting(self: Any, rec: Any) -> bool:
+        ok = record_next(self, rec)
+        taken.append(ok)
+        return ok
+
+    monkeypatch.setattr(rlog.LogWriter, "record_next", counting)
+    with Pipeline("Mixed") as pipe:
+        (_Mixed(name="src") @ Rate(hz=500)).then(_Sum(name="sum") @ Rate(hz=300), sync=Latest())
+    path = tmp_path / "mixed.mcap"
+    res = pipe.run(until=4.0, log=str(path))
+    assert res.faults == []
+    n = sum(c["steps"] for c in res.counts.values())
+    assert taken.count(True) > n * 0.8  # the sim's hot path took most records
+    r = rlog.open(path)
+    assert list(r.steps()) == list(res.steps())
+    outputs = 0
+    for s in r.steps("src"):
+        if not s.outputs:  # a step that returned None output nothing
+            continue
+        (mid,) = s.outputs
+        outputs += 1
+        got, want = r.message(mid).value, res.message(mid).value
+        if isinstance(want, np.ndarray):
+            assert np.array_equal(got, want)
+        else:
+            assert got == want and type(got) is type(want)
+    assert outputs > 1500
