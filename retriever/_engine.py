@@ -384,6 +384,9 @@ class Engine:
         self.on_error = on_error
         self.writer = writer
         self._log_bound: Any = None  # the writer given this run's layout (_log_bind)
+        #: the writer whose ``record_next`` takes this run's next scalar or empty record
+        #: (set by :meth:`_log_step` once a record is logged with steps back to back)
+        self.log_next: Any = None
         self.emit_event = on_event
         self._measured_wall_start = wall_start
         self.supervisor = SafetySupervisor()
@@ -862,7 +865,10 @@ class Engine:
         try:
             w.record(rec, ws, values)
         except LogError as e:
-            self._log_failed(w, rec, e)
+            self._log_failed(w, rec[2], e)
+            return
+        if self._measured_wall_start is None:
+            self.log_next = w  # what record_next needs holds from here on (_PUBLISH)
 
     def write_step(self, rec: Raw) -> None:
         """Log the record just appended, not its messages (the caller logged them)."""
@@ -872,16 +878,42 @@ class Engine:
         try:
             w.record(rec, self._wall_start(), None)
         except LogError as e:
-            self._log_failed(w, rec, e)
+            self._log_failed(w, rec[2], e)
 
-    def _log_failed(self, w: Any, rec: Raw, e: LogError) -> None:
+    def log_message(self, stream: Stream, i: int, wall_ns: int, *, full: bool) -> None:
+        """Log message ``i`` of ``stream`` apart from the record of the step that output
+        it (a realtime process's outputs; :meth:`write_step` logs the record after);
+        a write failure is the run's ``log`` fault, as in :meth:`_log_step`."""
+        w = self.writer
+        if w is None:
+            return
+        try:
+            w.message(stream.message(i), wall_ns, full=full)
+        except LogError as e:
+            self._log_failed(w, stream.keys[i], e)
+
+    def close_log(self) -> None:
+        """Close the run's log: what is queued, the summary, the footer. A failure (a
+        disk that filled up at the end) is the run's ``log`` fault at its last record's
+        tag, like one during the run; the file then reads like a crashed log
+        (``retriever log recover`` completes it)."""
+        w = self.writer
+        if w is None:
+            return
+        try:
+            w.close()
+        except LogError as e:
+            self._log_failed(w, self.raw[-1][R.key] if self.raw else 0, e)
+
+    def _log_failed(self, w: Any, key: int, e: LogError) -> None:
         """The log cannot be written (a full disk, an I/O error): a ``log`` safety fault
-        at this record's tag (the actuators' safe action runs), and the run goes on
-        without a log. The file holds everything up to the last complete chunk."""
+        at tag key ``key`` (the record or message being logged; the actuators' safe
+        action runs), and the run goes on without a log. The file holds everything up
+        to the last complete chunk."""
         cause = w.take_error() or e
-        self.writer = None
+        self.writer = self.log_next = None
         self.supervisor.report(
-            Fault("log", "log", key_tag(rec[2]), f"writing the log failed: {cause}", time_ns()),
+            Fault("log", "log", key_tag(key), f"writing the log failed: {cause}", time_ns()),
             from_step=False,
         )
 
@@ -896,6 +928,7 @@ class Engine:
             ],
         )
         self._log_bound = writer
+        self.log_next = None  # a writer bound anew is first given a record with record()
 
     # -- records kept in memory (run(keep=...), docs/design.md §7) ---------------------
     #: records between compactions of a run that does not keep everything
@@ -1024,12 +1057,8 @@ class Engine:
         return Trace(self.rt_list, self.raw, self.streams, self.start_wall, self.keep_n)
 
     def result(self, backend: str = "sim") -> RunResult:
-        w = self.writer
-        if w is not None and self.raw:  # a write error now is a fault of this run too
-            try:
-                w.flush()
-            except LogError as e:
-                self._log_failed(w, self.raw[-1], e)
+        if self.writer is not None:  # a write error now is a fault of this run too
+            self.close_log()
         trace = self.trace()
         return RunResult(
             ir=self.ir,
