@@ -147,7 +147,7 @@ def bench_program(seconds: float, tmp: str, compression: str) -> str:
     rss0 = _rss()
     res = pipe.run(until=seconds, log=path, log_options={"compression": compression})
     w2, p2, t2 = _cpu()
-    held = _rss() - rss0  # what the logged run's result keeps in memory
+    held = _rss() - rss0  # what the logged run's result keeps: every record and frame
     wall_nolog, main_nolog = w1 - w0, t1 - t0
     wall, main_cpu, proc_cpu = w2 - w1, t2 - t1, p2 - p1
     writer_cpu = proc_cpu - main_cpu  # every thread but the sim's: the log writer
@@ -159,6 +159,10 @@ def bench_program(seconds: float, tmp: str, compression: str) -> str:
     made_msgs = sum(1 for _ in res.messages())
     dropped = (made_steps - n_steps) + (made_msgs - n_msgs)
     assert res0.trace() == res.trace()
+    del res0, res
+    rss1 = _rss()
+    pipe.run(until=seconds, log=os.path.join(tmp, "none.mcap"), keep="none")
+    held_none = _rss() - rss1
     records = n_steps + n_msgs
     lines = [
         f"program: 30 Hz 640x480x3 camera, 200 Hz state, 1 kHz controller; {seconds:g} s "
@@ -173,8 +177,10 @@ def bench_program(seconds: float, tmp: str, compression: str) -> str:
         f"real time; sim thread +{main_cpu - main_nolog:.3f} s for logging "
         f"({(main_cpu - main_nolog) / seconds:.1%})",
         f"  per hour of run: log {size / 1e9 / seconds * 3600:.1f} GB on disk, "
-        f"memory +{held / 1e6 / seconds * 3600:.0f} MB held by the run "
-        f"(RSS growth over the logged run, scaled)",
+        f"memory +{held / 1e6 / seconds * 3600:.0f} MB held by a keep='all' run "
+        f"(RSS growth over the logged run, scaled); a keep='none' run grew "
+        f"{held_none / 1e6:.0f} MB in {seconds:g} s (writer queue and caches, bounded: "
+        f"benchmarks/bench_memory.py measures it across run lengths)",
     ]
     t_open = time.perf_counter()
     reader = rlog.open(path)
@@ -265,7 +271,11 @@ def main() -> None:
     ap.add_argument("--live", type=float, default=3.0, help="real-time seconds (0: skip)")
     ap.add_argument("--compression", default="auto")
     args = ap.parse_args()
-    tmp = tempfile.mkdtemp()
+    with tempfile.TemporaryDirectory(prefix="bench_log-") as tmp:
+        run(args, tmp)
+
+
+def run(args: argparse.Namespace, tmp: str) -> None:
     print(bench_program(args.seconds, tmp, args.compression))
     records = list(load(args.seconds))
     n = len(records)
