@@ -40,13 +40,15 @@ KEY_RECOVERED = "recovered"
 class Gap:
     """Consecutive records missing from one stream (``seq``) or flow (``tick``):
     ``first..last`` inclusive, between the tags ``after`` and ``before`` (ns) of the
-    records kept on either side (None at the start)."""
+    records kept on either side (None at the start). ``through`` marks a gap known only
+    from the steps kept: ``before`` is then the tag of the step that named ``last``."""
 
     name: str
     first: int
     last: int
     after: int | None
     before: int | None
+    through: bool = False
 
     @property
     def count(self) -> int:
@@ -105,9 +107,10 @@ class Recovery:
             ("flow", self.lost_steps, "tick"),
         ):
             for g in gaps:
+                until = "up to a step at" if g.through else "and before"
                 out.append(
                     f"lost {kind} {g.name}: {g.count} ({unit} {g.first}-{g.last}), "
-                    f"tags after {_s(g.after)} and before {_s(g.before)}"
+                    f"tags after {_s(g.after)} {until} {_s(g.before)}"
                 )
         if not self.damaged:
             out.append("no damaged chunks: every complete record was kept")
@@ -250,14 +253,33 @@ def _add(w: Any, channels: dict[int, int], body: memoryview) -> None:
 
 
 def _gaps(reader: LogReader) -> tuple[list[Gap], list[Gap]]:
-    """Missing seqs per stream and missing ticks per flow, from the records kept."""
+    """Missing seqs per stream and missing ticks per flow, from the records kept.
+
+    A stream's seqs run up to the highest one any kept record knows of: its kept
+    messages, and the outputs and consumed IDs of the kept steps. So a stream whose
+    first (or every) message batch was in a damaged chunk is named too, as long as a
+    kept step produced or read one of its messages."""
     streams: dict[str, list[tuple[int, int]]] = {}
     for _, (key, stream, seq, *_) in reader._message_entries(None):
         streams.setdefault(stream, []).append((seq, key_tag(key)[0]))
     flows: dict[str, list[tuple[int, int]]] = {}
+    known: dict[str, tuple[int, int]] = {}  # stream -> (highest seq named, its step's tag)
     for r in reader.steps():
         flows.setdefault(r.flow, []).append((r.tick, r.tag[0]))
-    msgs = [g for name in sorted(streams) for g in _runs(name, streams[name])]
+        for ids in (r.outputs, *r.consumed.values()):
+            for i in ids:
+                stream, _, seq = i.rpartition("#")
+                if stream and seq.isdigit() and int(seq) >= known.get(stream, (-1, 0))[0]:
+                    known[stream] = (int(seq), r.tag[0])
+    msgs = []
+    for name in sorted(streams.keys() | known.keys()):
+        kept = streams.get(name, [])
+        msgs += _runs(name, kept)
+        top, t_ns = known.get(name, (-1, 0))
+        last = max((n for n, _ in kept), default=-1)
+        if top > last:  # lost after its last kept message (or all of them)
+            after = next((t for n, t in kept if n == last), None)
+            msgs.append(Gap(name, last + 1, top, after, t_ns, through=True))
     steps = [g for name in sorted(flows) for g in _runs(name, flows[name])]
     return msgs, steps
 

@@ -6,6 +6,7 @@ is lost."""
 from __future__ import annotations
 
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -266,6 +267,40 @@ def test_a_damaged_first_chunk_loses_only_its_own_records(
     assert code == 1 and "declared only in a damaged chunk" in text
     assert len(rlog.open(fixed)._msgs) == len(c._msgs)
     assert second.record_offset > first.record_offset
+
+
+def reported_gaps(text: str) -> set[str]:
+    """The message IDs the report's "lost stream" lines name."""
+    ids = set()
+    for stream, a, b in re.findall(r"lost stream (\S+): \d+ \(seq (\d+)-(\d+)\)", text):
+        ids |= {f"{stream}#{n}" for n in range(int(a), int(b) + 1)}
+    return ids
+
+
+@pytest.mark.parametrize("which", [0, 1, -2])
+def test_the_report_names_every_lost_message_a_kept_record_knows_of(
+    which: int, clean_log: Path, tmp_path: Path, cli: Any
+) -> None:
+    """A stream's lost seqs run up to the highest one a kept message or step names, so a
+    stream whose first or only batch was in the damaged chunk is named too."""
+    clean = rlog.open(clean_log)
+    bad = tmp_path / "bad.mcap"
+    flip_in_chunk(clean_log, bad, clean._chunks[which], 0x02)
+    salvaged = rlog.open(bad, salvage=True)
+    kept = {m.id for m in salvaged.messages(values=False)}
+    lost = {m.id for m in clean.messages(values=False)} - kept
+    named: set[str] = set(kept)
+    for s in salvaged.steps():
+        named.update(s.outputs, *s.consumed.values())
+    top: dict[str, int] = {}
+    for i in named:
+        stream, seq = i.rsplit("#", 1)
+        top[stream] = max(top.get(stream, -1), int(seq))
+    knowable = {i for i in lost if int(i.rsplit("#", 1)[1]) <= top.get(i.rsplit("#", 1)[0], -1)}
+    assert knowable, "the damage hits no message a kept record names"
+    code, text = cli("log", "recover", str(bad), "-o", str(tmp_path / "fixed.mcap"))
+    assert code == 1, text
+    assert reported_gaps(text) == knowable
 
 
 def test_a_crash_inside_a_record_is_a_cut_not_damage(
