@@ -268,9 +268,9 @@ def _gaps(reader: LogReader) -> tuple[list[Gap], list[Gap]]:
         flows.setdefault(r.flow, []).append((r.tick, r.tag[0]))
         for ids in (r.outputs, *r.consumed.values()):
             for i in ids:
-                stream, _, seq = i.rpartition("#")
-                if stream and seq.isdigit() and int(seq) >= known.get(stream, (-1, 0))[0]:
-                    known[stream] = (int(seq), r.tag[0])
+                name, _, digits = i.rpartition("#")
+                if name and digits.isdigit() and int(digits) >= known.get(name, (-1, 0))[0]:
+                    known[name] = (int(digits), r.tag[0])
     msgs = []
     for name in sorted(streams.keys() | known.keys()):
         kept = streams.get(name, [])
