@@ -78,6 +78,7 @@ class RunResult:
         self._streams_src = streams
         self._streams_dict = streams if isinstance(streams, dict) else None
         self._index: dict[str, Message] | None = None
+        self._reader: Any = None  # the log, opened once for message() and streams
         self.faults = faults
         self.drops = drops
         self.log_path = log_path
@@ -149,12 +150,19 @@ class RunResult:
             return iter(self._streams.get(stream, ()))
         return (m for name in sorted(self._streams) for m in self._streams[name])
 
-    def message(self, msg_id: str) -> Message:
-        if self._keep_n is not None:
+    def _log_reader(self, what: str) -> Any:
+        """The run's log, opened (and checked) once: a lookup is then one chunk read (the
+        reader holds its per-chunk index and at most 64 MB of recently read chunks)."""
+        if self._reader is None:
             from . import log as _log
 
-            with _log.open(self._from_log("message()")) as r:
-                return r.message(msg_id)
+            self._reader = _log.open(self._from_log(what))
+        return self._reader
+
+    def message(self, msg_id: str) -> Message:
+        """One message by ID (read back from the log when the run did not keep it)."""
+        if self._keep_n is not None:
+            return self._log_reader("message()").message(msg_id)
         if self._index is None:
             self._index = {m.id: m for ms in self._streams.values() for m in ms}
         return self._index[msg_id]
@@ -162,10 +170,7 @@ class RunResult:
     @property
     def streams(self) -> tuple[str, ...]:
         if self._keep_n is not None:
-            from . import log as _log
-
-            with _log.open(self._from_log("streams")) as r:
-                return tuple(r.streams())
+            return tuple(self._log_reader("streams").streams())
         return tuple(sorted(self._streams))
 
     def trace(self) -> list[tuple[Any, ...]]:

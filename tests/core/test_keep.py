@@ -176,6 +176,26 @@ def test_none_with_a_log_reads_back_the_records_a_kept_run_has(
     assert rep.ok and rep.steps == replay(full, canonical.build()).steps
 
 
+def test_lookups_by_id_on_a_run_that_kept_nothing_open_its_log_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import retriever.log as rlog
+
+    res = canonical.build().run(until=5.0, log=str(tmp_path / "none.mcap"), keep="none")
+    opened: list[str] = []
+    real_open = rlog.open
+
+    def counting_open(path: Any, **kw: Any) -> Any:
+        opened.append(str(path))
+        return real_open(path, **kw)
+
+    monkeypatch.setattr(rlog, "open", counting_open)
+    ids = [f"camera_source.out#{i}" for i in (0, 40, 7, 149)]
+    assert [res.message(i).id for i in ids] == ids
+    assert "camera_source.out" in res.streams
+    assert opened == [str(tmp_path / "none.mcap")]
+
+
 def test_a_run_that_kept_nothing_and_logged_nothing_says_so(small_compaction: None) -> None:
     res = canonical.build().run(until=5.0, keep="none")
     assert res.counts["controller_flow"] == {"steps": 1000, "skipped": 0, "late": 0, "faults": 0}
