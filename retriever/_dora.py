@@ -243,7 +243,8 @@ def load_deployment(
 
 
 def wiring(ir: GraphIR, dep: Deployment) -> dict[str, Any]:
-    """Who sends what to whom: per node its remote streams (dora output ``m<i>``),
+    """Who sends what to whom: per node its remote streams (``m<i>``, sent on dora
+    outputs ``d<stream>`` that bundle the streams with the same receivers),
     the nodes it hears watermarks and events from, and the event names it forwards."""
     node_of = dep.node_of()
     streams = sorted({f"{f.name}.{o}" for f in ir.flows for o in f.outputs})
@@ -283,11 +284,21 @@ def wiring(ir: GraphIR, dep: Deployment) -> dict[str, Any]:
                 for c in to:
                     nodes[c]["events_from"].add(p)
                     nodes[c]["wm_from"].add(p)
+    # A node's streams with the same receiving nodes share one dora output (a bundle,
+    # ``d<first stream id>``): a step's new messages to them travel as one dora message.
+    receivers: dict[str, set[str]] = {}
+    for name, d in nodes.items():
+        for s in d["inputs"]:
+            receivers.setdefault(s, set()).add(name)
     out: dict[str, Any] = {}
     for name, d in nodes.items():
+        groups: dict[tuple[str, ...], list[str]] = {}
+        for s in sorted(d["outputs"]):
+            groups.setdefault(tuple(sorted(receivers[s])), []).append(s)
         out[name] = {
             "flows": d["flows"],
             "machine": d["machine"],
+            "bundles": {f"d{ss[0]}": ss for ss in sorted(groups.values())},
             "outputs": sorted(d["outputs"]),
             "inputs": sorted(d["inputs"]),
             "wm_from": sorted(d["wm_from"]),
@@ -300,6 +311,14 @@ def wiring(ir: GraphIR, dep: Deployment) -> dict[str, Any]:
 def _producer_node(stream_id: str, sid: dict[str, str], node_of: dict[str, str]) -> str:
     name = next(s for s, i in sid.items() if i == stream_id)
     return node_of[name.rpartition(".")[0]]
+
+
+def _bundle_of(
+    stream_id: str, wired: dict[str, Any], node_of: dict[str, str], sid: dict[str, str]
+) -> str:
+    """The dora output (bundle) that carries remote stream ``stream_id``."""
+    bundles = wired["nodes"][_producer_node(stream_id, sid, node_of)]["bundles"]
+    return next(b for b, ss in bundles.items() if stream_id in ss)
 
 
 def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: str) -> str:
@@ -332,11 +351,11 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
         # The run directory and the node name by environment: a path may hold spaces.
         for k, v in {**env, "RETRIEVER_DORA_RUNDIR": rundir, "RETRIEVER_DORA_NODE": name}.items():
             lines.append(f"      {k}: {json.dumps(v)}")
-        outputs = [*d["outputs"], "wm", "ev", "fault", "t0", "nack"]
+        outputs = [*d["bundles"], "wm", "ev", "fault", "t0", "nack"]
         lines.append(f"    outputs: [{', '.join(outputs)}]")
         inputs: list[tuple[str, str, bool]] = []  # (id, source, lossless control input)
-        for s in d["inputs"]:
-            inputs.append((s, f"{_producer_node(s, sid, node_of)}/{s}", False))
+        for b in sorted({_bundle_of(s, wired, node_of, sid) for s in d["inputs"]}):
+            inputs.append((b, f"{_producer_node(b[1:], sid, node_of)}/{b}", False))
         for p in d["wm_from"]:
             inputs.append((f"w_{p}", f"{p}/wm", True))
         for p in d["events_from"]:

@@ -52,9 +52,24 @@ RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 500_000_000
 SEND_RETRY_NS = 50_000_000
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
+BUNDLE_MAX = 64  # messages per dora message
+RELEASE_BACKLOG = 1  # superseded arrays a stream may hold in shared memory between steps
 NACK_AFTER_NS = 30_000_000  # a message this overdue is asked for again
 NACK_MAX = 256  # sequence numbers per nack  # from the last node up to t = 0
 START_TIMEOUT_NS = 60_000_000_000
+
+
+class _Released:
+    """The value of a received message no step can read any more, dropped to free
+    dora's shared memory (its producer's log holds its ID, as ``log="ids"`` says)."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "<released dora buffer>"
+
+
+RELEASED = _Released()
 
 
 class _Stop(Exception):
@@ -124,6 +139,11 @@ class NodeRun:
         # Streams this node sends, and receives.
         by_id = {i: s for s, i in sid.items()}
         self.out: list[tuple[Any, str]] = [(eng.streams[by_id[i]], i) for i in me["outputs"]]
+        # The dora output (bundle) of each stream sent, and the streams of each received.
+        self.bundle_out = {i: b for b, ss in me["bundles"].items() for i in ss}
+        self.bundle_from = {
+            b: n for n, d in wired["nodes"].items() if n != name for b in d["bundles"]
+        }
         self.sent = {i: 0 for _, i in self.out}
         self.n_logged = 0
         self.n_drops = 0
@@ -135,6 +155,23 @@ class NodeRun:
         self.ready: set[str] = set()  # nodes that said they are up (the first node)
         self.inputs = {i: eng.streams[s] for s, i in sid.items() if i in set(me["inputs"])}
         self.early: dict[str, dict[int, tuple[int, int, Any]]] = {i: {} for i in self.inputs}
+        # Received arrays leave dora's shared memory (_release_inputs): those no local
+        # port can read again are dropped when the log needs no copy of them (their
+        # producer logs IDs only), the others copied once a newer message arrived.
+        self.released = dict.fromkeys(self.inputs, 0)
+        self.n_freed = {"dropped": 0, "copied": 0}
+        readers: dict[str, list[Any]] = {i: [] for i in self.inputs}
+        stream_iid = {id(st): i for i, st in self.inputs.items()}
+        for rt in self.local:
+            for pt, st in zip(rt.ports, rt.in_streams, strict=True):
+                if id(st) in stream_iid:
+                    readers[stream_iid[id(st)]].append(pt)
+        self.droppable = {
+            i
+            for i, st in self.inputs.items()
+            if all(p.newest_only for p in readers[i])
+            and not eng.rts[st.name.rpartition(".")[0]].log_full
+        }
         # The remote ports of each local flow: (port, producer node); "asap" producers
         # are never waited for (docs/design.md §3.9).
         self.remote_ports: dict[int, list[tuple[str, str]]] = {}
@@ -251,25 +288,50 @@ class NodeRun:
         if promise is not None:
             counts = [self.n_ev_sent, self.n_fault_sent, *(len(stream) for stream, _ in self.out)]
             md_wm = {"w": promise, "wc": counts}
+        bundles: dict[str, list[tuple[Any, str, int]]] = {}
         for stream, i in new:
             n = len(stream)
-            while self.sent[i] < n:
-                self._send(stream, i, self.sent[i], md_wm)
-                self.sent[i] += 1
+            bundles.setdefault(self.bundle_out[i], []).extend(
+                (stream, i, q) for q in range(self.sent[i], n)
+            )
+            self.sent[i] = n
+        for b, msgs in bundles.items():
+            self._send_bundle(b, msgs, md_wm)
 
-    def _send(self, stream: Any, out_id: str, i: int, extra: dict[str, Any]) -> None:
+    def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
+        """Send messages ``(stream, stream id, seq)`` on dora output ``b`` as one dora
+        message per ``BUNDLE_MAX``: a struct array with one field per message, each a
+        one-element list of the value's Arrow array (numeric numpy arrays zero-copy,
+        anything else its codec bytes); the watermark promise ``extra`` rides on the
+        last one (it covers them all)."""
         pa = self.pa
-        v = stream.values[i]
-        md: dict[str, Any] = {"k": stream.keys[i], "t": stream.ts[i], "q": i, **extra}
-        if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
-            md["c"] = "a"
-            md["dt"] = v.dtype.str
-            md["sh"] = ",".join(str(d) for d in v.shape)
-            data = pa.array(np.ascontiguousarray(v).reshape(-1))
-        else:
-            md["c"] = "b"
-            data = pa.array(np.frombuffer(encode(v), dtype=np.uint8))
-        self._out(out_id, data, md)
+        for at in range(0, len(msgs), BUNDLE_MAX):
+            part = msgs[at : at + BUNDLE_MAX]
+            kids, sids, ks, ts, qs, cs, dts, shs = [], [], [], [], [], [], [], []
+            for stream, i, q in part:
+                v = stream.values[q]
+                if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
+                    cs.append("a")
+                    dts.append(v.dtype.str)
+                    shs.append(",".join(str(d) for d in v.shape))
+                    flat = pa.array(np.ascontiguousarray(v).reshape(-1))
+                else:
+                    cs.append("b")
+                    dts.append("")
+                    shs.append("")
+                    flat = pa.array(np.frombuffer(encode(v), dtype=np.uint8))
+                offsets = pa.array([0, len(flat)], type=pa.int64())
+                kids.append(pa.LargeListArray.from_arrays(offsets, flat))
+                sids.append(i)
+                ks.append(stream.keys[q])
+                ts.append(stream.ts[q])
+                qs.append(q)
+            md: dict[str, Any] = {"s": sids, "k": ks, "t": ts, "q": qs, "c": cs, "dt": dts}
+            md["sh"] = shs
+            if at + BUNDLE_MAX >= len(msgs):
+                md.update(extra)
+            names = [str(j) for j in range(len(kids))]
+            self._out(b, pa.StructArray.from_arrays(kids, names=names), md)
 
     def _log_new(self) -> None:
         """Log the records made since the last call and the messages they output
@@ -297,14 +359,15 @@ class NodeRun:
             self.n_drops += 1
 
     @staticmethod
-    def _value(value: Any, md: dict[str, Any]) -> Any:
-        if md["c"] == "a":
+    def _value(value: Any, codec: str, dtype: str, shape: str) -> Any:
+        """A message's value from its Arrow array (a view into dora's buffer for a
+        numeric array) and its ``c``/``dt``/``sh`` metadata."""
+        if codec == "a":
             arr = value.to_numpy(zero_copy_only=False)
-            dt = np.dtype(md["dt"])
+            dt = np.dtype(dtype)
             if arr.dtype != dt:
                 arr = arr.astype(dt)
-            shape = tuple(int(d) for d in md["sh"].split(",")) if md["sh"] else ()
-            arr = arr.reshape(shape)
+            arr = arr.reshape(tuple(int(d) for d in shape.split(",")) if shape else ())
             arr.flags.writeable = False
             return arr
         return decode(value.to_numpy(zero_copy_only=False).tobytes())
@@ -429,18 +492,18 @@ class NodeRun:
         stream = self.out_by_id.get(out_id)
         if stream is None:
             return
-        for q in md["q"]:
-            if 0 <= int(q) < self.sent[out_id]:
-                self.resent += 1
-                self._send(stream, out_id, int(q), {})
+        qs = [int(q) for q in md["q"] if 0 <= int(q) < self.sent[out_id]]
+        self.resent += len(qs)
+        if qs:
+            self._send_bundle(self.bundle_out[out_id], [(stream, out_id, q) for q in qs], {})
 
     def _handle(self, ev: dict[str, Any]) -> None:
         kind = ev["type"]
         if kind == "INPUT":
             iid: str = ev["id"]
             md = ev.get("metadata") or {}
-            if iid in self.inputs:
-                self._message(iid, ev["value"], md)
+            if iid in self.bundle_from:
+                self._bundle(iid, ev["value"], md)
             elif iid.startswith("w_"):
                 p = iid[2:]
                 vals = ev["value"].to_pylist()
@@ -487,19 +550,16 @@ class NodeRun:
             elif self.stop_reason is None:
                 self.stop_reason = "dora stop"
 
-    def _message(self, iid: str, value: Any, md: dict[str, Any]) -> None:
-        stream = self.inputs[iid]
-        q = int(md["q"])
-        if q < len(stream):
-            return  # a resent copy of a message that arrived after all
-        early = self.early[iid]
-        early[q] = (int(md["k"]), int(md["t"]), self._value(value, md))
-        while len(stream) in early:  # append in sequence order (IDs are positions)
-            k, t, v = early.pop(len(stream))
-            i = stream.append(k, t, v)
-            self.got[iid] += 1
-            self._release(stream, i - 1)
-        p = self.producer_of[iid]
+    def _bundle(self, b: str, value: Any, md: dict[str, Any]) -> None:
+        """One dora message of bundle ``b`` (see _send_bundle): its messages appended,
+        then the watermark it carries."""
+        kids = value.flatten()
+        cs, dts, shs = md["c"], md["dt"], md["sh"]
+        for j, (iid, q, k, t) in enumerate(zip(md["s"], md["q"], md["k"], md["t"], strict=True)):
+            if iid in self.inputs:
+                v = self._value(kids[j].flatten(), cs[j], dts[j], shs[j])
+                self._message(iid, int(q), int(k), int(t), v)
+        p = self.bundle_from[b]
         if "w" in md:
             counts = md["wc"]
             outs = self.outputs_of[p]
@@ -513,19 +573,56 @@ class NodeRun:
             )
         self._apply_wm(p)
 
-    @staticmethod
-    def _release(stream: Any, i: int) -> None:
-        """Move message ``i`` out of dora's shared memory once a newer one arrived: a
-        stream keeps every message, and a pool whose buffers stay referenced fills up
-        (then the producer's next large send fails). The newest stays zero-copy; the
-        copy holds the same bytes (same hash, same trace)."""
-        if i < 0:
-            return
-        v = stream.values[i]
-        if type(v) is np.ndarray and v.nbytes >= SHM_MIN_BYTES and not v.flags.owndata:
-            c = v.copy()
-            c.flags.writeable = False
-            stream.values[i] = c
+    def _message(self, iid: str, q: int, k: int, t: int, v: Any) -> None:
+        stream = self.inputs[iid]
+        if q < len(stream):
+            return  # a resent copy of a message that arrived after all
+        early = self.early[iid]
+        early[q] = (k, t, v)
+        while len(stream) in early:  # append in sequence order (IDs are positions)
+            k, t, v = early.pop(len(stream))
+            stream.append(k, t, v)
+            self.got[iid] += 1
+
+    def _progress(self) -> int:
+        """A tag key no local step still to come is below."""
+        b = min(self.cur_key, self.heap[0][0] if self.heap else INF)
+        return min(b, self._events_bound()) if self.remote_triggered else b
+
+    def _release_inputs(self, copy_backlog: int = 0) -> None:
+        """Move received arrays out of dora's shared memory: a stream keeps every
+        message, and a pool whose buffers stay referenced fills up (then the
+        producer's next large send fails). A message of a ``droppable`` stream that
+        no step still to come can read (a newer one is visible at every such tag) is
+        dropped; any other is copied once a newer one arrived (the copy holds the same
+        bytes: same hash, same trace) — on arrival only past ``copy_backlog`` of
+        them, else after a step, off the path to the next step. The newest stays
+        zero-copy."""
+        progress = -1
+        for iid, stream in self.inputs.items():
+            i, last = self.released[iid], len(stream) - 1
+            if i >= last:
+                continue
+            vals, keys = stream.values, stream.keys
+            if iid in self.droppable:
+                if progress < 0:
+                    progress = self._progress()
+                while i < last and keys[i + 1] <= progress:
+                    v = vals[i]
+                    if type(v) is np.ndarray and v.nbytes >= SHM_MIN_BYTES and not v.flags.owndata:
+                        vals[i] = RELEASED
+                        self.n_freed["dropped"] += 1
+                    i += 1
+            elif last - i > copy_backlog:
+                while i < last:
+                    v = vals[i]
+                    if type(v) is np.ndarray and v.nbytes >= SHM_MIN_BYTES and not v.flags.owndata:
+                        c = v.copy()
+                        c.flags.writeable = False
+                        vals[i] = c
+                        self.n_freed["copied"] += 1
+                    i += 1
+            self.released[iid] = i
 
     def _poll(self, timeout_s: float) -> None:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
@@ -545,6 +642,8 @@ class NodeRun:
         for e in batch:
             if e is not None:
                 self._handle(e)
+        if batch:
+            self._release_inputs(RELEASE_BACKLOG)
         if self.stop_reason is not None:
             raise _Stop
         if self.disconnected is not None:
@@ -617,6 +716,7 @@ class NodeRun:
         }
         status["watermarks"] = {p: self.wm[p] for p in sorted(self.wm)}
         status["nacked"] = self.nacks
+        status["shm_released"] = self.n_freed
         status["resent"] = self.resent
         status["pending_watermarks"] = {p: len(v) for p, v in sorted(self.wm_pending.items())}
         status["dead_inputs"] = sorted(self.dead)
@@ -653,15 +753,17 @@ class NodeRun:
     def _log_dead_inputs(self) -> None:
         """Log what this node received from nodes that died in its last
         ``RESCUE_NS``: a dead node's part loses its unflushed tail (up to its flush
-        interval), so replay finds those messages here (the merge keeps one copy)."""
+        interval), so replay finds those messages here (the merge keeps one copy), as
+        their producer logs them: IDs only for a ``log="ids"`` flow."""
         for iid, stream in sorted(self.inputs.items()):
             p = next((n for n, outs in self.outputs_of.items() if iid in outs), None)
             if p is None or (p not in self.dead and p not in self.lost) or not len(stream):
                 continue
+            full = self.engine.rts[stream.name.rpartition(".")[0]].log_full
             last_t = stream.keys[-1] >> MICRO_BITS
             for i in range(len(stream)):
                 if (stream.keys[i] >> MICRO_BITS) >= last_t - RESCUE_NS:
-                    self.writer.message(stream.message(i), wall_ns())
+                    self.writer.message(stream.message(i), wall_ns(), full=full)
 
     def _loop(self) -> None:
         until_key = self.until_ns << MICRO_BITS
@@ -756,6 +858,7 @@ class NodeRun:
         self.remaining.remove(rt)
         self._send_outputs(self._watermark())
         self._log_new()
+        self._release_inputs()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -193,6 +193,9 @@ class Port(ABC):
     keeps_backlog = False
     #: readable by a ``realtime="process"`` flow (newest message from a slot ring)
     process_ok = False
+    #: selects only the newest visible message: a message is never read again once a
+    #: newer one is visible at every tag still to come (the dora backend frees it)
+    newest_only = False
 
     def __init__(self, name: str, where: str, policy: Any, producer: str) -> None:
         self.name = name
@@ -230,6 +233,7 @@ class LatestPort(Port):
     policy: Latest
     fault_kind = "stale"
     process_ok = True
+    newest_only = True
 
     def __init__(self, name: str, where: str, policy: Latest, producer: str) -> None:
         super().__init__(name, where, policy, producer)

@@ -117,6 +117,39 @@ def build_frames(n: int = 32768) -> Pipeline:
     return pipe
 
 
+class Renders(Flow):
+    """An array and its tick per step, the array logged as IDs only (``log="ids"``):
+    a consumer's dora node may free each array once a newer one is visible."""
+
+    outputs = ("frame", "n")
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def step(self, inp: Any) -> dict[str, Any]:
+        return {"frame": np.full(self.n, float(self.tick)), "n": self.tick}
+
+
+class RenderCheck(Flow):
+    """The frame's sum against the tick it came with: both from one step of the
+    producer (one snapshot holds both), so a value freed too early shows here."""
+
+    def step(self, inp: Any) -> float:
+        if inp.frame is None or inp.n is None:
+            return -1.0
+        assert float(inp.frame.sum()) == float(inp.n) * len(inp.frame), "a wrong frame"
+        return float(inp.n)
+
+
+def build_renders(n: int = 32768) -> Pipeline:
+    src = Renders(n, name="renders", log="ids") @ Rate(hz=50)
+    dst = RenderCheck(name="render_check") @ Rate(hz=20, phase=0.005)
+    with Pipeline("DoraRenders") as pipe:
+        src["frame"].then(dst, sync=Latest(), port="frame")
+        src["n"].then(dst, sync=Latest(), port="n")
+    return pipe
+
+
 class SlowPlanner(Source):
     """Takes 0.15 s of wall time per step (a model call) within its 0.3 s latency."""
 

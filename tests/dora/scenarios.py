@@ -157,6 +157,23 @@ def frames_run(out: str) -> dict[str, Any]:
     }
 
 
+def renders_run(out: str) -> dict[str, Any]:
+    """256 KB arrays logged as IDs at 50 Hz, read at 20 Hz: the consumer's node frees
+    the arrays it can no longer read instead of copying them."""
+    log = os.path.join(out, "renders.mcap")
+    res = flows.build_renders(FRAME).run(backend="dora", until=2.0, log=log, max_wait=1.0)
+    sim = flows.build_renders(FRAME).run(until=2.0)
+    return {
+        "same": _trace(res) == _trace(sim),
+        "diff": _first_diff(_trace(res), _trace(sim)),
+        "checks": [m.value for m in res.messages("render_check.out")][:3],
+        "late": sum(1 for r in res.steps() if r.late),
+        "nodes": {n: s["ended"] for n, s in res.stats["nodes"].items()},
+        "released": res.stats["nodes"]["render_check"]["shm_released"],
+        "received": res.stats["nodes"]["render_check"]["received"]["renders.frame"][0],
+    }
+
+
 def modes_run(out: str) -> dict[str, Any]:
     """semantics="arrival" runs; a step that raises ends the run with DoraNodeError;
     with on_error="fault" it is a fault that stops the arm in the other node."""
@@ -208,6 +225,7 @@ SCENARIOS = {
     "let": let_run,
     "modes": modes_run,
     "frames": frames_run,
+    "renders": renders_run,
     "two_canonical": two_canonical,
     "two_kill": two_kill,
     "canonical": canonical_run,

@@ -147,25 +147,46 @@ def test_arrays_travel_through_shared_memory_with_the_sim_trace(tmp_path) -> Non
     assert r["divergences"] == 0
 
 
-def test_a_received_array_leaves_shared_memory_once_a_newer_one_arrived() -> None:
+def test_received_arrays_leave_shared_memory_copied_or_freed_when_unreadable(tmp_path) -> None:
+    r = scenario("renders", str(tmp_path))
+    assert r["nodes"] == {"renders": "until", "render_check": "until"}
+    assert r["late"] == 0 and r["same"], r["diff"]
+    assert r["checks"][:2] == [0.0, 2.0]  # the snapshot at 5 ms sees tick 0, at 55 ms tick 2
+    # all frames that arrived (up to 100) but the newest were freed without a copy
+    # (log="ids", read by Latest)
+    assert r["received"] >= 90
+    assert r["released"] == {"copied": 0, "dropped": r["received"] - 1}
+
+
+def test_a_received_array_is_copied_out_once_a_newer_one_arrived() -> None:
     import numpy as np
 
-    from retriever._dora_node import NodeRun
+    from retriever._dora_node import RELEASED, NodeRun
     from retriever._edges import Stream
 
-    backing = np.arange(2048, dtype=np.float64)  # stands in for a dora buffer
-    s = Stream("cam.out")
-    for k in range(2):
-        view = backing[k * 1024 : (k + 1) * 1024]
-        view.flags.writeable = False
-        s.append(k, k, view)
-    s.append(2, 2, np.zeros(4))  # small: never on the shared-memory path
-    NodeRun._release(s, 0)
-    NodeRun._release(s, 2)
-    assert s.values[0].flags.owndata and not s.values[0].flags.writeable
-    assert np.array_equal(s.values[0], backing[:1024])
-    assert s.values[1].base is backing  # the newest stays zero-copy
-    assert s.values[2].base is None
+    backing = np.arange(4096, dtype=np.float64)  # stands in for dora buffers
+    node = NodeRun.__new__(NodeRun)  # only the release bookkeeping, no dora
+    copy, drop = Stream("cam.out"), Stream("render.frame")
+    for k in range(3):
+        for s in (copy, drop):
+            view = backing[k * 1024 : (k + 1) * 1024]
+            view.flags.writeable = False
+            s.append(k << 20, k, view)
+    copy.append(3 << 20, 3, np.zeros(4))  # small: never on the shared-memory path
+    node.inputs = {"m0": copy, "m1": drop}
+    node.released = {"m0": 0, "m1": 0}
+    node.droppable = {"m1"}
+    node.n_freed = {"dropped": 0, "copied": 0}
+    node.heap, node.remote_triggered = [(2 << 20, 1, 0, None)], []
+    node.cur_key = 1 << 20  # a step at tag 1 still to come: message 1 may be read
+    node._release_inputs()
+    assert copy.values[0].flags.owndata and not copy.values[0].flags.writeable
+    assert np.array_equal(copy.values[0], backing[:1024]) and copy.values[2].flags.owndata
+    assert drop.values[0] is RELEASED and drop.values[1].base is backing
+    node.cur_key = 1 << 62  # the tag done: the next step is at tag 2, which reads message 2
+    node._release_inputs()
+    assert drop.values[1] is RELEASED and drop.values[2].base is backing
+    assert node.n_freed == {"dropped": 2, "copied": 3}
 
 
 def test_a_step_within_its_latency_holds_up_no_consumer(tmp_path) -> None:

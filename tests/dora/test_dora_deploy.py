@@ -76,13 +76,46 @@ def test_a_machine_makes_the_run_distributed_and_the_dataflow_says_where() -> No
     # The controller's chunks come from vla_skill_flow's node: data on the direct path,
     # its watermarks on the lossless daemon path.
     vla = wired["streams"]["vla_skill_flow.out"]
-    assert f"{vla}: {{source: vla_skill_flow/{vla}, queue_size: 100000}}" in robot
+    assert wired["nodes"]["vla_skill_flow"]["bundles"][f"d{vla}"] == [vla]
+    assert f"d{vla}: {{source: vla_skill_flow/d{vla}, queue_size: 100000}}" in robot
     assert (
         "w_vla_skill_flow: {source: vla_skill_flow/wm, queue_size: 100000, "
         "queue_policy: backpressure}" in robot
     )
     # The camera's frames go to the other nodes that read them.
-    assert wired["nodes"]["robot"]["outputs"] == [wired["streams"]["camera_source.out"]]
+    cam = wired["streams"]["camera_source.out"]
+    assert wired["nodes"]["robot"]["outputs"] == [cam]
+    assert wired["nodes"]["robot"]["bundles"] == {f"d{cam}": [cam]}
+
+
+def test_streams_with_the_same_receivers_share_one_dora_output() -> None:
+    from retriever import Flow, Latest, Pipeline, Rate, Source
+
+    class Pair(Source):
+        outputs = ("a", "b", "c")
+
+        def step(self, inp: object) -> dict[str, int]:
+            return {"a": 1, "b": 2, "c": 3}
+
+    class Use(Flow):
+        def step(self, inp: object) -> None:
+            return None
+
+    src = Pair(name="src") @ Rate(hz=10)
+    u1, u2 = Use(name="u1") @ Rate(hz=10), Use(name="u2") @ Rate(hz=10)
+    with Pipeline("bundles") as pipe:
+        src["a"].then(u1, sync=Latest(), port="a")
+        src["b"].then(u1, sync=Latest(), port="b")
+        src["c"].then(u2, sync=Latest(), port="c")
+    ir = pipe.compile()
+    wired = wiring(ir, load_deployment(None, ir))
+    sid = wired["streams"]
+    a, b, c = sid["src.a"], sid["src.b"], sid["src.c"]
+    assert wired["nodes"]["src"]["bundles"] == {f"d{a}": [a, b], f"d{c}": [c]}
+    yml = dataflow_yaml(ir, load_deployment(None, ir), wired, "/tmp/run")
+    u1_part = yml[yml.index("  - id: u1") : yml.index("  - id: u2")]
+    assert f"d{a}: {{source: src/d{a}, queue_size: 100000}}" in u1_part
+    assert f"d{c}:" not in u1_part
 
 
 def test_the_two_machine_example_names_both_machines() -> None:
