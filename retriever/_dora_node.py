@@ -70,6 +70,7 @@ class _Released:
 
 
 RELEASED = _Released()
+_EMPTY = np.zeros(0, dtype=np.uint8)
 
 
 class _Stop(Exception):
@@ -160,6 +161,7 @@ class NodeRun:
         # producer logs IDs only), the others copied once a newer message arrived.
         self.released = dict.fromkeys(self.inputs, 0)
         self.n_freed = {"dropped": 0, "copied": 0}
+        self._offsets_of: dict[int, Any] = {}
         readers: dict[str, list[Any]] = {i: [] for i in self.inputs}
         stream_iid = {id(st): i for i, st in self.inputs.items()}
         for rt in self.local:
@@ -301,9 +303,9 @@ class NodeRun:
     def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
         """Send messages ``(stream, stream id, seq)`` on dora output ``b`` as one dora
         message per ``BUNDLE_MAX``: a struct array with one field per message, each a
-        one-element list of the value's Arrow array (numeric numpy arrays zero-copy,
-        anything else its codec bytes); the watermark promise ``extra`` rides on the
-        last one (it covers them all)."""
+        one-element list of the value's bytes (a numeric numpy array's own buffer,
+        zero-copy; anything else its codec bytes); the watermark promise ``extra``
+        rides on the last one (it covers them all)."""
         pa = self.pa
         for at in range(0, len(msgs), BUNDLE_MAX):
             part = msgs[at : at + BUNDLE_MAX]
@@ -314,14 +316,13 @@ class NodeRun:
                     cs.append("a")
                     dts.append(v.dtype.str)
                     shs.append(",".join(str(d) for d in v.shape))
-                    flat = pa.array(np.ascontiguousarray(v).reshape(-1))
+                    raw = np.ascontiguousarray(v).reshape(-1).view(np.uint8)
                 else:
                     cs.append("b")
                     dts.append("")
                     shs.append("")
-                    flat = pa.array(np.frombuffer(encode(v), dtype=np.uint8))
-                offsets = pa.array([0, len(flat)], type=pa.int64())
-                kids.append(pa.LargeListArray.from_arrays(offsets, flat))
+                    raw = np.frombuffer(encode(v), dtype=np.uint8)
+                kids.append(pa.LargeListArray.from_arrays(self._offsets(raw.size), pa.array(raw)))
                 sids.append(i)
                 ks.append(stream.keys[q])
                 ts.append(stream.ts[q])
@@ -332,6 +333,15 @@ class NodeRun:
                 md.update(extra)
             names = [str(j) for j in range(len(kids))]
             self._out(b, pa.StructArray.from_arrays(kids, names=names), md)
+
+    def _offsets(self, n: int) -> Any:
+        """The offsets ``[0, n]`` of a one-element list array (kept: sizes repeat)."""
+        offs = self._offsets_of.get(n)
+        if offs is None:
+            if len(self._offsets_of) > 256:
+                self._offsets_of.clear()
+            offs = self._offsets_of[n] = self.pa.array(np.array([0, n], dtype=np.int64))
+        return offs
 
     def _log_new(self) -> None:
         """Log the records made since the last call and the messages they output
@@ -359,18 +369,15 @@ class NodeRun:
             self.n_drops += 1
 
     @staticmethod
-    def _value(value: Any, codec: str, dtype: str, shape: str) -> Any:
-        """A message's value from its Arrow array (a view into dora's buffer for a
-        numeric array) and its ``c``/``dt``/``sh`` metadata."""
+    def _value(raw: np.ndarray, codec: str, dtype: str, shape: str) -> Any:
+        """A message's value from its bytes (a view into dora's buffer) and its
+        ``c``/``dt``/``sh`` metadata: a numeric array as a read-only view of them."""
         if codec == "a":
-            arr = value.to_numpy(zero_copy_only=False)
-            dt = np.dtype(dtype)
-            if arr.dtype != dt:
-                arr = arr.astype(dt)
+            arr = raw.view(np.dtype(dtype))
             arr = arr.reshape(tuple(int(d) for d in shape.split(",")) if shape else ())
             arr.flags.writeable = False
             return arr
-        return decode(value.to_numpy(zero_copy_only=False).tobytes())
+        return decode(raw.tobytes())
 
     def _out(self, output: str, data: Any, md: dict[str, Any] | None = None) -> None:
         """Send on a dora output. A failure means this node lost its daemon (its
@@ -553,11 +560,19 @@ class NodeRun:
     def _bundle(self, b: str, value: Any, md: dict[str, Any]) -> None:
         """One dora message of bundle ``b`` (see _send_bundle): its messages appended,
         then the watermark it carries."""
-        kids = value.flatten()
+        ids = md["s"]
+        # the struct's buffers: its validity, then per message the list's validity and
+        # offsets, the bytes' validity and the bytes
+        bufs = value.buffers()
+        if len(bufs) != 1 + 4 * len(ids) or value.offset:
+            raise RuntimeError(f"node {self.name}: a malformed message on {b} ({value.type})")
         cs, dts, shs = md["c"], md["dt"], md["sh"]
-        for j, (iid, q, k, t) in enumerate(zip(md["s"], md["q"], md["k"], md["t"], strict=True)):
+        for j, (iid, q, k, t) in enumerate(zip(ids, md["q"], md["k"], md["t"], strict=True)):
             if iid in self.inputs:
-                v = self._value(kids[j].flatten(), cs[j], dts[j], shs[j])
+                lo, hi = np.frombuffer(bufs[2 + 4 * j], dtype=np.int64, count=2)
+                data = bufs[4 + 4 * j]
+                raw = np.frombuffer(data, dtype=np.uint8)[lo:hi] if data is not None else _EMPTY
+                v = self._value(raw, cs[j], dts[j], shs[j])
                 self._message(iid, int(q), int(k), int(t), v)
         p = self.bundle_from[b]
         if "w" in md:
