@@ -162,6 +162,7 @@ class NodeRun:
         self.released = dict.fromkeys(self.inputs, 0)
         self.n_freed = {"dropped": 0, "copied": 0}
         self._offsets_of: dict[int, Any] = {}
+        self._no_payload = pa.array(np.zeros(0, dtype=np.uint8))
         readers: dict[str, list[Any]] = {i: [] for i in self.inputs}
         stream_iid = {id(st): i for i, st in self.inputs.items()}
         for rt in self.local:
@@ -302,14 +303,16 @@ class NodeRun:
 
     def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
         """Send messages ``(stream, stream id, seq)`` on dora output ``b`` as one dora
-        message per ``BUNDLE_MAX``: a struct array with one field per message, each a
-        one-element list of the value's bytes (a numeric numpy array's own buffer,
-        zero-copy; anything else its codec bytes); the watermark promise ``extra``
-        rides on the last one (it covers them all)."""
+        message per ``BUNDLE_MAX``. A value's bytes are a numeric numpy array's own
+        buffer or anything else's codec bytes; those under ``SHM_MIN_BYTES`` travel
+        in the metadata (``v``: ``"x"`` and their hex), larger ones as the Arrow
+        payload, zero-copy: the one array itself, or a struct array with a field per
+        value, each a one-element list of its bytes. The watermark promise ``extra``
+        rides on the last dora message (it covers them all)."""
         pa = self.pa
         for at in range(0, len(msgs), BUNDLE_MAX):
             part = msgs[at : at + BUNDLE_MAX]
-            kids, sids, ks, ts, qs, cs, dts, shs = [], [], [], [], [], [], [], []
+            big, sids, ks, ts, qs, cs, dts, shs, vs = [], [], [], [], [], [], [], [], []
             for stream, i, q in part:
                 v = stream.values[q]
                 if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
@@ -317,22 +320,40 @@ class NodeRun:
                     dts.append(v.dtype.str)
                     shs.append(",".join(str(d) for d in v.shape))
                     raw = np.ascontiguousarray(v).reshape(-1).view(np.uint8)
+                    if raw.size < SHM_MIN_BYTES:
+                        vs.append("x" + raw.tobytes().hex())
+                    else:
+                        vs.append("")
+                        big.append(raw)
                 else:
                     cs.append("b")
                     dts.append("")
                     shs.append("")
-                    raw = np.frombuffer(encode(v), dtype=np.uint8)
-                kids.append(pa.LargeListArray.from_arrays(self._offsets(raw.size), pa.array(raw)))
+                    data = encode(v)
+                    if len(data) < SHM_MIN_BYTES:
+                        vs.append("x" + data.hex())
+                    else:
+                        vs.append("")
+                        big.append(np.frombuffer(data, dtype=np.uint8))
                 sids.append(i)
                 ks.append(stream.keys[q])
                 ts.append(stream.ts[q])
                 qs.append(q)
             md: dict[str, Any] = {"s": sids, "k": ks, "t": ts, "q": qs, "c": cs, "dt": dts}
             md["sh"] = shs
+            md["v"] = vs
             if at + BUNDLE_MAX >= len(msgs):
                 md.update(extra)
-            names = [str(j) for j in range(len(kids))]
-            self._out(b, pa.StructArray.from_arrays(kids, names=names), md)
+            if not big:
+                payload = self._no_payload
+            elif len(big) == 1:
+                payload = pa.array(big[0])
+            else:
+                kids = [
+                    pa.LargeListArray.from_arrays(self._offsets(r.size), pa.array(r)) for r in big
+                ]
+                payload = pa.StructArray.from_arrays(kids, names=[str(j) for j in range(len(big))])
+            self._out(b, payload, md)
 
     def _offsets(self, n: int) -> Any:
         """The offsets ``[0, n]`` of a one-element list array (kept: sizes repeat)."""
@@ -367,6 +388,28 @@ class NodeRun:
         while self.n_drops < len(eng.drops):
             w.drop(eng.drops[self.n_drops])
             self.n_drops += 1
+
+    def _payload(self, b: str, value: Any, n: int) -> list[np.ndarray]:
+        """The ``n`` large values' bytes of a bundle's payload (views into dora's
+        buffer; see _send_bundle)."""
+        if n == 0:
+            return []
+        bufs = value.buffers()
+        if n == 1 and len(bufs) == 2 and value.type == self.pa.uint8():
+            data = bufs[1]
+            if data is None:
+                return [_EMPTY]
+            return [np.frombuffer(data, dtype=np.uint8)[value.offset : value.offset + len(value)]]
+        # a struct: its validity, then per value the list's validity and offsets, the
+        # bytes' validity and the bytes
+        if len(bufs) != 1 + 4 * n or value.offset:
+            raise RuntimeError(f"node {self.name}: a malformed message on {b} ({value.type})")
+        out = []
+        for j in range(n):
+            lo, hi = np.frombuffer(bufs[2 + 4 * j], dtype=np.int64, count=2)
+            data = bufs[4 + 4 * j]
+            out.append(np.frombuffer(data, dtype=np.uint8)[lo:hi] if data is not None else _EMPTY)
+        return out
 
     @staticmethod
     def _value(raw: np.ndarray, codec: str, dtype: str, shape: str) -> Any:
@@ -560,20 +603,18 @@ class NodeRun:
     def _bundle(self, b: str, value: Any, md: dict[str, Any]) -> None:
         """One dora message of bundle ``b`` (see _send_bundle): its messages appended,
         then the watermark it carries."""
-        ids = md["s"]
-        # the struct's buffers: its validity, then per message the list's validity and
-        # offsets, the bytes' validity and the bytes
-        bufs = value.buffers()
-        if len(bufs) != 1 + 4 * len(ids) or value.offset:
-            raise RuntimeError(f"node {self.name}: a malformed message on {b} ({value.type})")
+        vs = md["v"]
+        big = self._payload(b, value, sum(1 for x in vs if not x))
         cs, dts, shs = md["c"], md["dt"], md["sh"]
-        for j, (iid, q, k, t) in enumerate(zip(ids, md["q"], md["k"], md["t"], strict=True)):
+        at = 0
+        for j, (iid, q, k, t) in enumerate(zip(md["s"], md["q"], md["k"], md["t"], strict=True)):
+            if vs[j]:
+                raw = np.frombuffer(bytes.fromhex(vs[j][1:]), dtype=np.uint8)
+            else:
+                raw = big[at]
+                at += 1
             if iid in self.inputs:
-                lo, hi = np.frombuffer(bufs[2 + 4 * j], dtype=np.int64, count=2)
-                data = bufs[4 + 4 * j]
-                raw = np.frombuffer(data, dtype=np.uint8)[lo:hi] if data is not None else _EMPTY
-                v = self._value(raw, cs[j], dts[j], shs[j])
-                self._message(iid, int(q), int(k), int(t), v)
+                self._message(iid, int(q), int(k), int(t), self._value(raw, cs[j], dts[j], shs[j]))
         p = self.bundle_from[b]
         if "w" in md:
             counts = md["wc"]

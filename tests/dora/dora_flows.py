@@ -118,16 +118,19 @@ def build_frames(n: int = 32768) -> Pipeline:
 
 
 class Renders(Flow):
-    """An array and its tick per step, the array logged as IDs only (``log="ids"``):
-    a consumer's dora node may free each array once a newer one is visible."""
+    """Two arrays and the tick per step, logged as IDs only (``log="ids"``): a
+    consumer's dora node may free each array once a newer one is visible. The three
+    travel in one dora message (two large values and a small one)."""
 
-    outputs = ("frame", "n")
+    outputs = ("frame", "mask", "n")
 
     def __init__(self, n: int) -> None:
         self.n = n
 
     def step(self, inp: Any) -> dict[str, Any]:
-        return {"frame": np.full(self.n, float(self.tick)), "n": self.tick}
+        mask = np.zeros((64, self.n // 256), dtype=bool)
+        mask[self.tick % 64] = True
+        return {"frame": np.full(self.n, float(self.tick)), "mask": mask, "n": self.tick}
 
 
 class RenderCheck(Flow):
@@ -135,9 +138,11 @@ class RenderCheck(Flow):
     producer (one snapshot holds both), so a value freed too early shows here."""
 
     def step(self, inp: Any) -> float:
-        if inp.frame is None or inp.n is None:
+        if inp.frame is None or inp.mask is None or inp.n is None:
             return -1.0
         assert float(inp.frame.sum()) == float(inp.n) * len(inp.frame), "a wrong frame"
+        assert inp.mask.shape == (64, len(inp.frame) // 256), "a wrong mask shape"
+        assert np.flatnonzero(inp.mask.any(axis=1)).tolist() == [inp.n % 64], "a wrong mask"
         return float(inp.n)
 
 
@@ -146,6 +151,7 @@ def build_renders(n: int = 32768) -> Pipeline:
     dst = RenderCheck(name="render_check") @ Rate(hz=20, phase=0.005)
     with Pipeline("DoraRenders") as pipe:
         src["frame"].then(dst, sync=Latest(), port="frame")
+        src["mask"].then(dst, sync=Latest(), port="mask")
         src["n"].then(dst, sync=Latest(), port="n")
     return pipe
 

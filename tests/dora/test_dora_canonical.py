@@ -152,10 +152,11 @@ def test_received_arrays_leave_shared_memory_copied_or_freed_when_unreadable(tmp
     assert r["nodes"] == {"renders": "until", "render_check": "until"}
     assert r["late"] == 0 and r["same"], r["diff"]
     assert r["checks"][:2] == [0.0, 2.0]  # the snapshot at 5 ms sees tick 0, at 55 ms tick 2
-    # all frames that arrived (up to 100) but the newest were freed without a copy
-    # (log="ids", read by Latest)
-    assert r["received"] >= 90
-    assert r["released"] == {"copied": 0, "dropped": r["received"] - 1}
+    # the frames and masks (up to 100 each, one dora message per step with the tick)
+    # that arrived, all but the newest freed without a copy (log="ids", read by Latest)
+    n = r["received"]["renders.frame"]
+    assert n >= 90 and r["received"] == {f"renders.{o}": n for o in ("frame", "mask", "n")}
+    assert r["released"] == {"copied": 0, "dropped": 2 * (n - 1)}
 
 
 def test_a_received_array_is_copied_out_once_a_newer_one_arrived() -> None:
