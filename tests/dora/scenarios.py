@@ -170,9 +170,7 @@ def renders_run(out: str) -> dict[str, Any]:
         "late": sum(1 for r in res.steps() if r.late),
         "nodes": {n: s["ended"] for n, s in res.stats["nodes"].items()},
         "released": res.stats["nodes"]["render_check"]["shm_released"],
-        "received": {
-            s: n for s, (n, _) in res.stats["nodes"]["render_check"]["received"].items()
-        },
+        "received": {s: n for s, (n, _) in res.stats["nodes"]["render_check"]["received"].items()},
     }
 
 

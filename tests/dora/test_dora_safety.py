@@ -58,10 +58,12 @@ def test_a_realtime_actuator_flow_with_its_driver_in_its_own_node(tmp_path) -> N
     assert r["nodes"]["arm"]["flows"] == ["arm"]
     assert r["arm_steps"] == 400 and r["counter_steps"] == 100
     assert not r["faults"] and [m for m in r["marks"] if "safe_stop" in m] == []
-    # Realtime flows never wait for inputs: what was not there in time is "late"
-    # (at least the first ticks), and the record says what was consumed, so the
-    # merged log still replays exactly.
-    assert 0 < r["arm_late"] < 100
+    # Realtime flows never wait for inputs: what was not there in time (the counter's
+    # watermark more than one arm period late, if ever) is "late", and the record says
+    # what was consumed, so the merged log still replays exactly; without a late
+    # input the trace is the sim's.
+    assert r["arm_late"] < 100
+    assert r["same"] or r["arm_late"] > 0, r["diff"]
     assert r["divergences"] == 0
 
 
