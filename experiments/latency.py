@@ -1,6 +1,6 @@
 """Latency vs payload: a producer -> consumer pair on every backend, 8 B .. 64 MB.
 
-    python experiments/latency.py [--quick] --out DIR [--backends trio,process,...]
+    python experiments/latency.py [--quick] --out DIR [--backends trio,process,...] [--rounds R]
 
 writes DIR/latency.csv (``backend,payload_bytes,p50_us,p99_us,trials``) and
 DIR/latency.png (log-log). Latency is the producer's publish -> the consumer's step
@@ -164,29 +164,48 @@ def row(backend: str, size: int, lat: list[float]) -> dict[str, object]:
             "p99_us": round(float(p99), 1), "trials": len(lat)}  # fmt: skip
 
 
-def run_backends(backends: list[str], sizes: list[int], quick: bool) -> list[dict[str, object]]:
+def run_backends(
+    backends: list[str], sizes: list[int], quick: bool, rounds: int = 1
+) -> list[dict[str, object]]:
+    """Every backend at every size, size by size (the backends of one size measured
+    back to back, under the same machine load), ``rounds`` times over; a row pools
+    its rounds' samples."""
     rows = []
+    ready = []
     for b in backends:
         why = unavailable(b)
         if why is not None:
             print(f"{b}: unavailable ({why}); its rows have no numbers", flush=True)
             rows += [row(b, s, []) for s in sizes]
-            continue
-        for s in sizes:
-            try:
-                lat = measure(b, s, trials(s, quick, b))
-            except Exception as e:  # a failed row is reported as such, never left out
-                why = " ".join(str(e).split())[:400]
-                print(f"{b:>12} {fmt(s):>7} FAILED: {type(e).__name__}: {why}", flush=True)
-                lat = []
-            rows.append(row(b, s, lat))
-            r = rows[-1]
-            print(f"{b:>12} {fmt(s):>7} p50 {r['p50_us']:>9} us  p99 {r['p99_us']:>9} us  "
-                  f"n={r['trials']}", flush=True)  # fmt: skip
+        else:
+            ready.append(b)
+    for s in sizes:
+        lats: dict[str, list[float]] = {b: [] for b in ready}
+        failed: set[str] = set()
+        for k in range(rounds):
+            for b in ready:
+                if b in failed:
+                    continue
+                try:
+                    lat = measure(b, s, trials(s, quick, b))
+                except Exception as e:  # a failed row is reported as such, never left out
+                    why = " ".join(str(e).split())[:400]
+                    print(f"{b:>12} {fmt(s):>7} FAILED: {type(e).__name__}: {why}", flush=True)
+                    failed.add(b)
+                    lats[b] = []
+                    continue
+                lats[b] += lat
+                r = row(b, s, lat)
+                tag = f" (round {k + 1}/{rounds})" if rounds > 1 else ""
+                print(f"{b:>12} {fmt(s):>7} p50 {r['p50_us']:>9} us  p99 {r['p99_us']:>9} us  "
+                      f"n={r['trials']}{tag}", flush=True)  # fmt: skip
+        rows += [row(b, s, lats[b]) for b in ready]
     return rows
 
 
-def isolated(backends: list[str], sizes: list[int], quick: bool) -> list[dict[str, object]]:
+def isolated(
+    backends: list[str], sizes: list[int], quick: bool, rounds: int = 1
+) -> list[dict[str, object]]:
     """The dora rows: this command again, inside a private network namespace."""
     with tempfile.TemporaryDirectory(prefix="latency-netns-") as tmp:
         argv = [
@@ -202,7 +221,11 @@ def isolated(backends: list[str], sizes: list[int], quick: bool) -> list[dict[st
         ]
         argv += ["--quick"] if quick else []  # fmt: skip
         argv += [] if TRIALS is None else ["--trials", str(TRIALS)]
-        budget = 300 + sum(trials(s, quick) / rate_hz(s) * 6 + 30 for s in sizes) * len(backends)
+        argv += ["--rounds", str(rounds)]
+        budget = (
+            300
+            + sum(trials(s, quick) / rate_hz(s) * 6 + 30 for s in sizes) * len(backends) * rounds
+        )
         done = _netns.run_isolated(argv, timeout=budget)
         sys.stdout.write(done.stdout)
         if done.returncode != 0:
@@ -284,6 +307,10 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="5 sizes, 30 trials each")
     ap.add_argument("--backends", default=",".join(BACKENDS))
     ap.add_argument("--trials", type=int, help="trials per size (default 300/100; quick 30)")
+    ap.add_argument(
+        "--rounds", type=int, default=1,
+        help="measure every size this many times, the backends alternating (pooled)",
+    )  # fmt: skip
     ap.add_argument("--sizes", help=argparse.SUPPRESS)  # the isolated child's sizes
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -293,23 +320,25 @@ def main() -> None:
         ap.error(f"unknown backend {bad[0]!r}; expected some of {', '.join(BACKENDS)}")
     if args.trials is not None and args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
+    if args.rounds < 1:
+        ap.error(f"--rounds must be >= 1, got {args.rounds}")
     global TRIALS
     TRIALS = args.trials
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else (
         QUICK_SIZES if args.quick else SIZES)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     if args.inside:  # already in the private namespace: run everything asked
-        write_csv(args.out / "latency.csv", run_backends(backends, sizes, args.quick))
+        write_csv(args.out / "latency.csv", run_backends(backends, sizes, args.quick, args.rounds))
         return
     local = [b for b in backends if b not in DORA]
     remote = [b for b in backends if b in DORA]
-    rows = run_backends(local, sizes, args.quick)
+    rows = run_backends(local, sizes, args.quick, args.rounds)
     if remote:
         ready = [b for b in remote if unavailable(b) is None]
         rows += run_backends([b for b in remote if b not in ready], sizes, args.quick)
         if ready:
             try:
-                rows += isolated(ready, sizes, args.quick)
+                rows += isolated(ready, sizes, args.quick, args.rounds)
             except (RuntimeError, subprocess.TimeoutExpired) as e:
                 print(f"the isolated dora rows failed: {e}", flush=True)
                 rows += [row(b, s, []) for b in ready for s in sizes]

@@ -824,8 +824,11 @@ class NodeRun:
     def _loop(self) -> None:
         until_key = self.until_ns << MICRO_BITS
         heap = self.heap
+        polled = False  # a wait just polled: what arrived is handled already
         while True:
-            self._poll(0)
+            if not polled:
+                self._poll(0)
+            polled = True
             key = heap[0][0] if heap else INF
             ebound = self._events_bound()
             if key >= until_key:
@@ -837,6 +840,7 @@ class NodeRun:
                     self._mark_lost_events()
                     if self._events_bound() >= until_key:
                         return
+                    polled = False
                     continue
                 self._poll_until(end)
                 continue
@@ -851,8 +855,10 @@ class NodeRun:
                     continue
                 self._mark_lost_events()
                 if self._events_bound() <= key:
+                    polled = False
                     continue
             self._run_tag(key, t_ns, deadline)
+            polled = False
 
     def _mark_lost_events(self) -> None:
         now = monotonic_ns()
