@@ -142,6 +142,10 @@ class NodeRun:
         self.out: list[tuple[Any, str]] = [(eng.streams[by_id[i]], i) for i in me["outputs"]]
         # The dora output (bundle) of each stream sent, and the streams of each received.
         self.bundle_out = {i: b for b, ss in me["bundles"].items() for i in ss}
+        self.bundle_to = {
+            b: {n for n, d in wired["nodes"].items() if set(ss) & set(d["inputs"])}
+            for b, ss in me["bundles"].items()
+        }
         self.bundle_from = {
             b: n for n, d in wired["nodes"].items() if n != name for b in d["bundles"]
         }
@@ -187,12 +191,19 @@ class NodeRun:
             self.remote_ports[rt.index] = ports
         # Watermarks heard: node -> effective tag key; pending ones wait for their messages.
         self.wm_from: list[str] = list(me["wm_from"])
+        # The nodes that hear this node's watermark (on "wm", or as a promise with data)
+        self.wm_to = {n for n, d in wired["nodes"].items() if name in d["wm_from"]}
         self.wm = {p: -1 for p in self.wm_from}
         self.wm_pending: dict[str, list[tuple[int, int, dict[str, int], int]]] = {
             p: [] for p in self.wm_from
         }
         self.got: dict[str, int] = dict.fromkeys(self.inputs, 0)
+        # Events heard, by producer node: each comes twice (in the data message of the
+        # step that emitted it, to be early, and on the lossless "ev" output), by index:
+        # ``got_ev`` counts those received without a gap, ``ev_ahead`` those past it.
         self.got_ev: dict[str, int] = dict.fromkeys(me["events_from"], 0)
+        self.ev_ahead: dict[str, set[int]] = {p: set() for p in me["events_from"]}
+        self.ev_queue: list[tuple[int, int, str]] = []  # (index, key, name) to send
         self.events_from = list(me["events_from"])
         self.outputs_of = {n: d["outputs"] for n, d in wired["nodes"].items()}
         self.producer_of = {i: n for n, outs in self.outputs_of.items() for i in outs}
@@ -269,9 +280,27 @@ class NodeRun:
     def _on_event(self, key: int, name: str) -> None:
         if self.subs.get(name) or name in BUILTIN_EVENTS:
             self._push_event(key, name)
-        if name in self.events_to:
+        if name in self.events_to:  # sent with the step's outputs (_send_outputs)
+            self.ev_queue.append((self.n_ev_sent, key, name))
             self.n_ev_sent += 1
-            self._out("ev", self.pa.array([key], type=self.pa.int64()), {"n": name})
+
+    def _flush_events(self) -> None:
+        """Send the queued events on ``ev`` (the lossless path)."""
+        queue, self.ev_queue = self.ev_queue, []
+        for i, key, name in queue:
+            self._out("ev", self.pa.array([key], type=self.pa.int64()), {"n": name, "i": i})
+
+    def _event(self, p: str, i: int, key: int, name: str) -> None:
+        """Event number ``i`` of node ``p`` (at tag ``key``), once however often it comes."""
+        ahead = self.ev_ahead[p]
+        if i < self.got_ev[p] or i in ahead:
+            return
+        ahead.add(i)
+        while self.got_ev[p] in ahead:
+            ahead.discard(self.got_ev[p])
+            self.got_ev[p] += 1
+        if self.subs.get(name) or name in BUILTIN_EVENTS:
+            self._push_event(key, name)
 
     def _send_fault(self, fault: Fault) -> None:
         self.n_fault_sent += 1
@@ -281,16 +310,24 @@ class NodeRun:
 
     # -- messages ------------------------------------------------------------------------
     def _send_outputs(self, promise: int | None = None) -> None:
-        """Send the local outputs remote nodes consume that are not sent yet. With
-        ``promise`` (the watermark as of now), each carries it with the message counts
-        it covers, so a consumer need not wait for a separate ``wm`` message."""
+        """Send the local outputs remote nodes consume that are not sent yet, then the
+        queued events. With ``promise`` (the watermark as of now), each carries it with
+        the message counts it covers, so a consumer need not wait for a separate
+        ``wm`` message. The events ride along with the outputs too (``ei``/``ek``/
+        ``en``): a consumer triggered by one then has all it needs in one message."""
         new = [(stream, i) for stream, i in self.out if self.sent[i] < len(stream)]
         if not new:
+            if self.ev_queue:
+                self._flush_events()
             return
         md_wm: dict[str, Any] = {}
         if promise is not None:
             counts = [self.n_ev_sent, self.n_fault_sent, *(len(stream) for stream, _ in self.out)]
             md_wm = {"w": promise, "wc": counts}
+        if self.ev_queue:
+            md_wm["ei"] = [e[0] for e in self.ev_queue]
+            md_wm["ek"] = [e[1] for e in self.ev_queue]
+            md_wm["en"] = [e[2] for e in self.ev_queue]
         bundles: dict[str, list[tuple[Any, str, int]]] = {}
         for stream, i in new:
             n = len(stream)
@@ -300,6 +337,12 @@ class NodeRun:
             self.sent[i] = n
         for b, msgs in bundles.items():
             self._send_bundle(b, msgs, md_wm)
+        if self.ev_queue:
+            self._flush_events()
+        if promise is not None and promise > self.announced:
+            heard = set().union(*(self.bundle_to[b] for b in bundles))
+            if heard >= self.wm_to:  # every node that waits on it has it: no "wm" needed
+                self.announced = promise
 
     def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
         """Send messages ``(stream, stream id, seq)`` on dora output ``b`` as one dora
@@ -468,13 +511,19 @@ class NodeRun:
         return INF if b >= INF else b - 1
 
     def _announce(self, force: bool = False) -> None:
-        """Send this node's watermark on ``wm`` if it moved."""
+        """Send this node's watermark on ``wm`` if it moved (and any queued event)."""
+        if self.ev_queue:
+            self._flush_events()
         wm = self._watermark()
         if wm > self.announced or force:
             self.announced = wm
             self._send_wm(wm)
 
     def _send_wm(self, wm: int) -> None:
+        if self.ev_queue:
+            self._flush_events()
+        if not self.wm_to:
+            return  # nobody waits on this node
         counts = [self.n_ev_sent, self.n_fault_sent, *(self.sent[i] for _, i in self.out)]
         self._out("wm", self.pa.array([wm, *counts], type=self.pa.int64()))
 
@@ -569,11 +618,7 @@ class NodeRun:
                 self._apply_wm(p)
             elif iid.startswith("e_"):
                 p = iid[2:]
-                key = int(ev["value"].to_pylist()[0])
-                name = md["n"]
-                self.got_ev[p] += 1
-                if self.subs.get(name) or name in BUILTIN_EVENTS:
-                    self._push_event(key, name)
+                self._event(p, int(md["i"]), int(ev["value"].to_pylist()[0]), md["n"])
                 self._apply_wm(p)
             elif iid.startswith("n_"):
                 self._resend(md)
@@ -616,6 +661,9 @@ class NodeRun:
             if iid in self.inputs:
                 self._message(iid, int(q), int(k), int(t), self._value(raw, cs[j], dts[j], shs[j]))
         p = self.bundle_from[b]
+        if "ei" in md and p in self.ev_ahead:
+            for i, key, name in zip(md["ei"], md["ek"], md["en"], strict=True):
+                self._event(p, int(i), int(key), name)
         if "w" in md:
             counts = md["wc"]
             outs = self.outputs_of[p]

@@ -196,3 +196,18 @@ def test_a_step_within_its_latency_holds_up_no_consumer(tmp_path) -> None:
     assert r["late"] == 0  # the planner's watermark ran 0.3 s ahead of its step
     assert r["same"], r["diff"]
     assert r["divergences"] == 0
+
+
+def test_an_event_counts_once_and_only_without_a_gap_before_it() -> None:
+    from retriever._dora_node import NodeRun
+
+    node = NodeRun.__new__(NodeRun)  # only the event bookkeeping, no dora
+    node.got_ev, node.ev_ahead = {"cam": 0}, {"cam": set()}
+    node.subs, node.heap, node._pending, node._order = {"shot": [object()]}, [], set(), 0
+    node._event("cam", 1, 20, "shot")  # came first in a data message; event 0 is not here
+    assert node.got_ev["cam"] == 0  # a watermark counting 1 event must still wait
+    node._event("cam", 1, 20, "shot")  # its copy on the lossless path
+    node._event("cam", 0, 10, "shot")
+    assert node.got_ev["cam"] == 2 and not node.ev_ahead["cam"]
+    node._event("cam", 0, 10, "shot")
+    assert sorted(k for k, *_ in node.heap) == [10, 20]  # each trigger scheduled once
