@@ -53,6 +53,7 @@ START_MARGIN_NS = 500_000_000
 SEND_RETRY_NS = 50_000_000
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
 BUNDLE_MAX = 64  # messages per dora message
+INLINE_MAX = 256  # values up to this many bytes travel in the metadata (as hex)
 RELEASE_BACKLOG = 1  # superseded arrays a stream may hold in shared memory between steps
 NACK_AFTER_NS = 30_000_000  # a message this overdue is asked for again
 NACK_MAX = 256  # sequence numbers per nack  # from the last node up to t = 0
@@ -347,7 +348,7 @@ class NodeRun:
     def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
         """Send messages ``(stream, stream id, seq)`` on dora output ``b`` as one dora
         message per ``BUNDLE_MAX``. A value's bytes are a numeric numpy array's own
-        buffer or anything else's codec bytes; those under ``SHM_MIN_BYTES`` travel
+        buffer or anything else's codec bytes; those up to ``INLINE_MAX`` travel
         in the metadata (``v``: ``"x"`` and their hex), larger ones as the Arrow
         payload, zero-copy: the one array itself, or a struct array with a field per
         value, each a one-element list of its bytes. The watermark promise ``extra``
@@ -363,7 +364,7 @@ class NodeRun:
                     dts.append(v.dtype.str)
                     shs.append(",".join(str(d) for d in v.shape))
                     raw = np.ascontiguousarray(v).reshape(-1).view(np.uint8)
-                    if raw.size < SHM_MIN_BYTES:
+                    if raw.size <= INLINE_MAX:
                         vs.append("x" + raw.tobytes().hex())
                     else:
                         vs.append("")
@@ -373,7 +374,7 @@ class NodeRun:
                     dts.append("")
                     shs.append("")
                     data = encode(v)
-                    if len(data) < SHM_MIN_BYTES:
+                    if len(data) <= INLINE_MAX:
                         vs.append("x" + data.hex())
                     else:
                         vs.append("")
@@ -514,6 +515,8 @@ class NodeRun:
         """Send this node's watermark on ``wm`` if it moved (and any queued event)."""
         if self.ev_queue:
             self._flush_events()
+        if not self.wm_to:
+            return  # nobody waits on this node
         wm = self._watermark()
         if wm > self.announced or force:
             self.announced = wm
