@@ -17,7 +17,9 @@ of this machine). Backends:
 
 The producer runs at 200 Hz up to 1 MB, 50 Hz up to 16 MB, 20 Hz above, so no edge is
 throughput-bound (``process`` above 128 KB: 50, 5 and 2 Hz, as its parent copies every
-message into shared memory, slower than that period). A periodic consumer may miss a
+message into shared memory, slower than that period); ``--hz N`` runs every size and
+backend at N Hz (a rate at which a retriever producer's log keeps up with hashing
+every large output: docs/experiments.md). A periodic consumer may miss a
 message (a newer one arrived first): ``trials`` counts the messages measured. The dora
 rows run inside a private network namespace that this command makes
 (``experiments/_netns.py``); a backend that is not installed gets a row with no
@@ -53,7 +55,13 @@ DORA_NATIVE_WARMUP_S = 2.0  # 8 B messages first: dora's shared-memory routes co
 DORA_WARMUP_S = 0.5  # retriever on dora starts its nodes 2 s before t = 0 already
 
 
+#: ``--hz``: one producer rate for every size and backend, overriding the defaults below
+HZ: int | None = None
+
+
 def rate_hz(size: int, backend: str = "") -> int:
+    if HZ is not None:
+        return HZ
     if backend == "process" and size > 128 << 10:
         # the parent encodes each message into the child's shared-memory slot (a copy,
         # ~3 ms/MB here): large payloads need a slower producer for it to keep up
@@ -222,6 +230,7 @@ def isolated(
         argv += ["--quick"] if quick else []  # fmt: skip
         argv += [] if TRIALS is None else ["--trials", str(TRIALS)]
         argv += ["--rounds", str(rounds)]
+        argv += [] if HZ is None else ["--hz", str(HZ)]
         budget = (
             300
             + sum(trials(s, quick) / rate_hz(s) * 6 + 30 for s in sizes) * len(backends) * rounds
@@ -275,7 +284,8 @@ def plot(path: Path, rows: list[dict[str, object]], quick: bool) -> None:
         ax.fill_between(xs, ys, p99, color=style[b][0], alpha=0.08, linewidth=0)
     ax.set_xlabel("payload (bytes)")
     ax.set_ylabel("publish -> consumer step start (us)")
-    ax.set_title("latency vs payload" + (" (--quick)" if quick else "") + "; band: p50..p99")
+    rate = f", all at {HZ} Hz" if HZ is not None else ""
+    ax.set_title(f"latency vs payload{' (--quick)' if quick else ''}{rate}; band: p50..p99")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -307,6 +317,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="5 sizes, 30 trials each")
     ap.add_argument("--backends", default=",".join(BACKENDS))
     ap.add_argument("--trials", type=int, help="trials per size (default 300/100; quick 30)")
+    ap.add_argument("--hz", type=int, help="one producer rate (Hz) for every size and backend")
     ap.add_argument(
         "--rounds", type=int, default=1,
         help="measure every size this many times, the backends alternating (pooled)",
@@ -322,8 +333,10 @@ def main() -> None:
         ap.error(f"--trials must be >= 1, got {args.trials}")
     if args.rounds < 1:
         ap.error(f"--rounds must be >= 1, got {args.rounds}")
-    global TRIALS
-    TRIALS = args.trials
+    if args.hz is not None and not 1 <= args.hz <= 1000:
+        ap.error(f"--hz must be in 1..1000, got {args.hz}")
+    global TRIALS, HZ
+    TRIALS, HZ = args.trials, args.hz
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else (
         QUICK_SIZES if args.quick else SIZES)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
