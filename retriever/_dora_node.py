@@ -143,10 +143,6 @@ class NodeRun:
         self.out: list[tuple[Any, str]] = [(eng.streams[by_id[i]], i) for i in me["outputs"]]
         # The dora output (bundle) of each stream sent, and the streams of each received.
         self.bundle_out = {i: b for b, ss in me["bundles"].items() for i in ss}
-        self.bundle_to = {
-            b: {n for n, d in wired["nodes"].items() if set(ss) & set(d["inputs"])}
-            for b, ss in me["bundles"].items()
-        }
         self.bundle_from = {
             b: n for n, d in wired["nodes"].items() if n != name for b in d["bundles"]
         }
@@ -205,6 +201,7 @@ class NodeRun:
         self.got_ev: dict[str, int] = dict.fromkeys(me["events_from"], 0)
         self.ev_ahead: dict[str, set[int]] = {p: set() for p in me["events_from"]}
         self.ev_queue: list[tuple[int, int, str]] = []  # (index, key, name) to send
+        self.ev_to = {n for n, d in wired["nodes"].items() if name in d["events_from"]}
         self.events_from = list(me["events_from"])
         self.outputs_of = {n: d["outputs"] for n, d in wired["nodes"].items()}
         self.producer_of = {i: n for n, outs in self.outputs_of.items() for i in outs}
@@ -285,11 +282,15 @@ class NodeRun:
             self.ev_queue.append((self.n_ev_sent, key, name))
             self.n_ev_sent += 1
 
-    def _flush_events(self) -> None:
-        """Send the queued events on ``ev`` (the lossless path)."""
+    def _flush_events(self, promise: dict[str, Any] | None = None) -> None:
+        """Send the queued events on ``ev`` (the lossless path), the last one with
+        ``promise`` (a watermark and its counts) if given."""
         queue, self.ev_queue = self.ev_queue, []
-        for i, key, name in queue:
-            self._out("ev", self.pa.array([key], type=self.pa.int64()), {"n": name, "i": i})
+        for n, (i, key, name) in enumerate(queue, 1):
+            md: dict[str, Any] = {"n": name, "i": i}
+            if promise and n == len(queue):
+                md.update(promise)
+            self._out("ev", self.pa.array([key], type=self.pa.int64()), md)
 
     def _event(self, p: str, i: int, key: int, name: str) -> None:
         """Event number ``i`` of node ``p`` (at tag ``key``), once however often it comes."""
@@ -339,10 +340,11 @@ class NodeRun:
         for b, msgs in bundles.items():
             self._send_bundle(b, msgs, md_wm)
         if self.ev_queue:
-            self._flush_events()
-        if promise is not None and promise > self.announced:
-            heard = set().union(*(self.bundle_to[b] for b in bundles))
-            if heard >= self.wm_to:  # every node that waits on it has it: no "wm" needed
+            # the events' lossless copies carry the promise too: a lost data message
+            # is then found at once, and with every waiting node among their
+            # receivers no "wm" message is needed
+            self._flush_events({k: md_wm[k] for k in ("w", "wc") if k in md_wm})
+            if promise is not None and promise > self.announced and self.ev_to >= self.wm_to:
                 self.announced = promise
 
     def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
@@ -622,7 +624,7 @@ class NodeRun:
             elif iid.startswith("e_"):
                 p = iid[2:]
                 self._event(p, int(md["i"]), int(ev["value"].to_pylist()[0]), md["n"])
-                self._apply_wm(p)
+                self._promise(p, md)
             elif iid.startswith("n_"):
                 self._resend(md)
             elif iid.startswith("f_") and "ready" in md:
@@ -667,6 +669,11 @@ class NodeRun:
         if "ei" in md and p in self.ev_ahead:
             for i, key, name in zip(md["ei"], md["ek"], md["en"], strict=True):
                 self._event(p, int(i), int(key), name)
+        self._promise(p, md)
+
+    def _promise(self, p: str, md: dict[str, Any]) -> None:
+        """Take the watermark promise a message of node ``p`` carries, if any; apply
+        what can be applied."""
         if "w" in md:
             counts = md["wc"]
             outs = self.outputs_of[p]
