@@ -1,6 +1,6 @@
 """Latency vs payload: a producer -> consumer pair on every backend, 8 B .. 64 MB.
 
-    python experiments/latency.py [--quick] --out DIR [--backends trio,process,...]
+    python experiments/latency.py [--quick] --out DIR [--backends trio,process,...] [--rounds R]
 
 writes DIR/latency.csv (``backend,payload_bytes,p50_us,p99_us,trials``) and
 DIR/latency.png (log-log). Latency is the producer's publish -> the consumer's step
@@ -17,7 +17,9 @@ of this machine). Backends:
 
 The producer runs at 200 Hz up to 1 MB, 50 Hz up to 16 MB, 20 Hz above, so no edge is
 throughput-bound (``process`` above 128 KB: 50, 5 and 2 Hz, as its parent copies every
-message into shared memory, slower than that period). A periodic consumer may miss a
+message into shared memory, slower than that period); ``--hz N`` runs every size and
+backend at N Hz (a rate at which a retriever producer's log keeps up with hashing
+every large output: docs/experiments.md). A periodic consumer may miss a
 message (a newer one arrived first): ``trials`` counts the messages measured. The dora
 rows run inside a private network namespace that this command makes
 (``experiments/_netns.py``); a backend that is not installed gets a row with no
@@ -53,7 +55,13 @@ DORA_NATIVE_WARMUP_S = 2.0  # 8 B messages first: dora's shared-memory routes co
 DORA_WARMUP_S = 0.5  # retriever on dora starts its nodes 2 s before t = 0 already
 
 
+#: ``--hz``: one producer rate for every size and backend, overriding the defaults below
+HZ: int | None = None
+
+
 def rate_hz(size: int, backend: str = "") -> int:
+    if HZ is not None:
+        return HZ
     if backend == "process" and size > 128 << 10:
         # the parent encodes each message into the child's shared-memory slot (a copy,
         # ~3 ms/MB here): large payloads need a slower producer for it to keep up
@@ -164,29 +172,48 @@ def row(backend: str, size: int, lat: list[float]) -> dict[str, object]:
             "p99_us": round(float(p99), 1), "trials": len(lat)}  # fmt: skip
 
 
-def run_backends(backends: list[str], sizes: list[int], quick: bool) -> list[dict[str, object]]:
+def run_backends(
+    backends: list[str], sizes: list[int], quick: bool, rounds: int = 1
+) -> list[dict[str, object]]:
+    """Every backend at every size, size by size (the backends of one size measured
+    back to back, under the same machine load), ``rounds`` times over; a row pools
+    its rounds' samples."""
     rows = []
+    ready = []
     for b in backends:
         why = unavailable(b)
         if why is not None:
             print(f"{b}: unavailable ({why}); its rows have no numbers", flush=True)
             rows += [row(b, s, []) for s in sizes]
-            continue
-        for s in sizes:
-            try:
-                lat = measure(b, s, trials(s, quick, b))
-            except Exception as e:  # a failed row is reported as such, never left out
-                why = " ".join(str(e).split())[:400]
-                print(f"{b:>12} {fmt(s):>7} FAILED: {type(e).__name__}: {why}", flush=True)
-                lat = []
-            rows.append(row(b, s, lat))
-            r = rows[-1]
-            print(f"{b:>12} {fmt(s):>7} p50 {r['p50_us']:>9} us  p99 {r['p99_us']:>9} us  "
-                  f"n={r['trials']}", flush=True)  # fmt: skip
+        else:
+            ready.append(b)
+    for s in sizes:
+        lats: dict[str, list[float]] = {b: [] for b in ready}
+        failed: set[str] = set()
+        for k in range(rounds):
+            for b in ready:
+                if b in failed:
+                    continue
+                try:
+                    lat = measure(b, s, trials(s, quick, b))
+                except Exception as e:  # a failed row is reported as such, never left out
+                    why = " ".join(str(e).split())[:400]
+                    print(f"{b:>12} {fmt(s):>7} FAILED: {type(e).__name__}: {why}", flush=True)
+                    failed.add(b)
+                    lats[b] = []
+                    continue
+                lats[b] += lat
+                r = row(b, s, lat)
+                tag = f" (round {k + 1}/{rounds})" if rounds > 1 else ""
+                print(f"{b:>12} {fmt(s):>7} p50 {r['p50_us']:>9} us  p99 {r['p99_us']:>9} us  "
+                      f"n={r['trials']}{tag}", flush=True)  # fmt: skip
+        rows += [row(b, s, lats[b]) for b in ready]
     return rows
 
 
-def isolated(backends: list[str], sizes: list[int], quick: bool) -> list[dict[str, object]]:
+def isolated(
+    backends: list[str], sizes: list[int], quick: bool, rounds: int = 1
+) -> list[dict[str, object]]:
     """The dora rows: this command again, inside a private network namespace."""
     with tempfile.TemporaryDirectory(prefix="latency-netns-") as tmp:
         argv = [
@@ -202,7 +229,12 @@ def isolated(backends: list[str], sizes: list[int], quick: bool) -> list[dict[st
         ]
         argv += ["--quick"] if quick else []  # fmt: skip
         argv += [] if TRIALS is None else ["--trials", str(TRIALS)]
-        budget = 300 + sum(trials(s, quick) / rate_hz(s) * 6 + 30 for s in sizes) * len(backends)
+        argv += ["--rounds", str(rounds)]
+        argv += [] if HZ is None else ["--hz", str(HZ)]
+        budget = (
+            300
+            + sum(trials(s, quick) / rate_hz(s) * 6 + 30 for s in sizes) * len(backends) * rounds
+        )
         done = _netns.run_isolated(argv, timeout=budget)
         sys.stdout.write(done.stdout)
         if done.returncode != 0:
@@ -252,7 +284,8 @@ def plot(path: Path, rows: list[dict[str, object]], quick: bool) -> None:
         ax.fill_between(xs, ys, p99, color=style[b][0], alpha=0.08, linewidth=0)
     ax.set_xlabel("payload (bytes)")
     ax.set_ylabel("publish -> consumer step start (us)")
-    ax.set_title("latency vs payload" + (" (--quick)" if quick else "") + "; band: p50..p99")
+    rate = f", all at {HZ} Hz" if HZ is not None else ""
+    ax.set_title(f"latency vs payload{' (--quick)' if quick else ''}{rate}; band: p50..p99")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -284,6 +317,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="5 sizes, 30 trials each")
     ap.add_argument("--backends", default=",".join(BACKENDS))
     ap.add_argument("--trials", type=int, help="trials per size (default 300/100; quick 30)")
+    ap.add_argument("--hz", type=int, help="one producer rate (Hz) for every size and backend")
+    ap.add_argument(
+        "--rounds", type=int, default=1,
+        help="measure every size this many times, the backends alternating (pooled)",
+    )  # fmt: skip
     ap.add_argument("--sizes", help=argparse.SUPPRESS)  # the isolated child's sizes
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -293,23 +331,27 @@ def main() -> None:
         ap.error(f"unknown backend {bad[0]!r}; expected some of {', '.join(BACKENDS)}")
     if args.trials is not None and args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
-    global TRIALS
-    TRIALS = args.trials
+    if args.rounds < 1:
+        ap.error(f"--rounds must be >= 1, got {args.rounds}")
+    if args.hz is not None and not 1 <= args.hz <= 1000:
+        ap.error(f"--hz must be in 1..1000, got {args.hz}")
+    global TRIALS, HZ
+    TRIALS, HZ = args.trials, args.hz
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else (
         QUICK_SIZES if args.quick else SIZES)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     if args.inside:  # already in the private namespace: run everything asked
-        write_csv(args.out / "latency.csv", run_backends(backends, sizes, args.quick))
+        write_csv(args.out / "latency.csv", run_backends(backends, sizes, args.quick, args.rounds))
         return
     local = [b for b in backends if b not in DORA]
     remote = [b for b in backends if b in DORA]
-    rows = run_backends(local, sizes, args.quick)
+    rows = run_backends(local, sizes, args.quick, args.rounds)
     if remote:
         ready = [b for b in remote if unavailable(b) is None]
         rows += run_backends([b for b in remote if b not in ready], sizes, args.quick)
         if ready:
             try:
-                rows += isolated(ready, sizes, args.quick)
+                rows += isolated(ready, sizes, args.quick, args.rounds)
             except (RuntimeError, subprocess.TimeoutExpired) as e:
                 print(f"the isolated dora rows failed: {e}", flush=True)
                 rows += [row(b, s, []) for b in ready for s in sizes]

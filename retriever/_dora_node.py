@@ -52,9 +52,26 @@ RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 500_000_000
 SEND_RETRY_NS = 50_000_000
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
+BUNDLE_MAX = 64  # messages per dora message
+INLINE_MAX = 256  # values up to this many bytes travel in the metadata (as hex)
+RELEASE_BACKLOG = 1  # superseded arrays a stream may hold in shared memory between steps
 NACK_AFTER_NS = 30_000_000  # a message this overdue is asked for again
 NACK_MAX = 256  # sequence numbers per nack  # from the last node up to t = 0
 START_TIMEOUT_NS = 60_000_000_000
+
+
+class _Released:
+    """The value of a received message no step can read any more, dropped to free
+    dora's shared memory (its producer's log holds its ID, as ``log="ids"`` says)."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "<released dora buffer>"
+
+
+RELEASED = _Released()
+_EMPTY = np.zeros(0, dtype=np.uint8)
 
 
 class _Stop(Exception):
@@ -124,6 +141,11 @@ class NodeRun:
         # Streams this node sends, and receives.
         by_id = {i: s for s, i in sid.items()}
         self.out: list[tuple[Any, str]] = [(eng.streams[by_id[i]], i) for i in me["outputs"]]
+        # The dora output (bundle) of each stream sent, and the streams of each received.
+        self.bundle_out = {i: b for b, ss in me["bundles"].items() for i in ss}
+        self.bundle_from = {
+            b: n for n, d in wired["nodes"].items() if n != name for b in d["bundles"]
+        }
         self.sent = {i: 0 for _, i in self.out}
         self.n_logged = 0
         self.n_drops = 0
@@ -135,6 +157,25 @@ class NodeRun:
         self.ready: set[str] = set()  # nodes that said they are up (the first node)
         self.inputs = {i: eng.streams[s] for s, i in sid.items() if i in set(me["inputs"])}
         self.early: dict[str, dict[int, tuple[int, int, Any]]] = {i: {} for i in self.inputs}
+        # Received arrays leave dora's shared memory (_release_inputs): those no local
+        # port can read again are dropped when the log needs no copy of them (their
+        # producer logs IDs only), the others copied once a newer message arrived.
+        self.released = dict.fromkeys(self.inputs, 0)
+        self.n_freed = {"dropped": 0, "copied": 0}
+        self._offsets_of: dict[int, Any] = {}
+        self._no_payload = pa.array(np.zeros(0, dtype=np.uint8))
+        readers: dict[str, list[Any]] = {i: [] for i in self.inputs}
+        stream_iid = {id(st): i for i, st in self.inputs.items()}
+        for rt in self.local:
+            for pt, st in zip(rt.ports, rt.in_streams, strict=True):
+                if id(st) in stream_iid:
+                    readers[stream_iid[id(st)]].append(pt)
+        self.droppable = {
+            i
+            for i, st in self.inputs.items()
+            if all(p.newest_only for p in readers[i])
+            and not eng.rts[st.name.rpartition(".")[0]].log_full
+        }
         # The remote ports of each local flow: (port, producer node); "asap" producers
         # are never waited for (docs/design.md §3.9).
         self.remote_ports: dict[int, list[tuple[str, str]]] = {}
@@ -147,12 +188,20 @@ class NodeRun:
             self.remote_ports[rt.index] = ports
         # Watermarks heard: node -> effective tag key; pending ones wait for their messages.
         self.wm_from: list[str] = list(me["wm_from"])
+        # The nodes that hear this node's watermark (on "wm", or as a promise with data)
+        self.wm_to = {n for n, d in wired["nodes"].items() if name in d["wm_from"]}
         self.wm = {p: -1 for p in self.wm_from}
         self.wm_pending: dict[str, list[tuple[int, int, dict[str, int], int]]] = {
             p: [] for p in self.wm_from
         }
         self.got: dict[str, int] = dict.fromkeys(self.inputs, 0)
+        # Events heard, by producer node: each comes twice (in the data message of the
+        # step that emitted it, to be early, and on the lossless "ev" output), by index:
+        # ``got_ev`` counts those received without a gap, ``ev_ahead`` those past it.
         self.got_ev: dict[str, int] = dict.fromkeys(me["events_from"], 0)
+        self.ev_ahead: dict[str, set[int]] = {p: set() for p in me["events_from"]}
+        self.ev_queue: list[tuple[int, int, str]] = []  # (index, key, name) to send
+        self.ev_to = {n for n, d in wired["nodes"].items() if name in d["events_from"]}
         self.events_from = list(me["events_from"])
         self.outputs_of = {n: d["outputs"] for n, d in wired["nodes"].items()}
         self.producer_of = {i: n for n, outs in self.outputs_of.items() for i in outs}
@@ -229,9 +278,31 @@ class NodeRun:
     def _on_event(self, key: int, name: str) -> None:
         if self.subs.get(name) or name in BUILTIN_EVENTS:
             self._push_event(key, name)
-        if name in self.events_to:
+        if name in self.events_to:  # sent with the step's outputs (_send_outputs)
+            self.ev_queue.append((self.n_ev_sent, key, name))
             self.n_ev_sent += 1
-            self._out("ev", self.pa.array([key], type=self.pa.int64()), {"n": name})
+
+    def _flush_events(self, promise: dict[str, Any] | None = None) -> None:
+        """Send the queued events on ``ev`` (the lossless path), the last one with
+        ``promise`` (a watermark and its counts) if given."""
+        queue, self.ev_queue = self.ev_queue, []
+        for n, (i, key, name) in enumerate(queue, 1):
+            md: dict[str, Any] = {"n": name, "i": i}
+            if promise and n == len(queue):
+                md.update(promise)
+            self._out("ev", self.pa.array([key], type=self.pa.int64()), md)
+
+    def _event(self, p: str, i: int, key: int, name: str) -> None:
+        """Event number ``i`` of node ``p`` (at tag ``key``), once however often it comes."""
+        ahead = self.ev_ahead[p]
+        if i < self.got_ev[p] or i in ahead:
+            return
+        ahead.add(i)
+        while self.got_ev[p] in ahead:
+            ahead.discard(self.got_ev[p])
+            self.got_ev[p] += 1
+        if self.subs.get(name) or name in BUILTIN_EVENTS:
+            self._push_event(key, name)
 
     def _send_fault(self, fault: Fault) -> None:
         self.n_fault_sent += 1
@@ -241,35 +312,103 @@ class NodeRun:
 
     # -- messages ------------------------------------------------------------------------
     def _send_outputs(self, promise: int | None = None) -> None:
-        """Send the local outputs remote nodes consume that are not sent yet. With
-        ``promise`` (the watermark as of now), each carries it with the message counts
-        it covers, so a consumer need not wait for a separate ``wm`` message."""
+        """Send the local outputs remote nodes consume that are not sent yet, then the
+        queued events. With ``promise`` (the watermark as of now), each carries it with
+        the message counts it covers, so a consumer need not wait for a separate
+        ``wm`` message. The events ride along with the outputs too (``ei``/``ek``/
+        ``en``): a consumer triggered by one then has all it needs in one message."""
         new = [(stream, i) for stream, i in self.out if self.sent[i] < len(stream)]
         if not new:
+            if self.ev_queue:
+                self._flush_events()
             return
         md_wm: dict[str, Any] = {}
         if promise is not None:
             counts = [self.n_ev_sent, self.n_fault_sent, *(len(stream) for stream, _ in self.out)]
             md_wm = {"w": promise, "wc": counts}
+        if self.ev_queue:
+            md_wm["ei"] = [e[0] for e in self.ev_queue]
+            md_wm["ek"] = [e[1] for e in self.ev_queue]
+            md_wm["en"] = [e[2] for e in self.ev_queue]
+        bundles: dict[str, list[tuple[Any, str, int]]] = {}
         for stream, i in new:
             n = len(stream)
-            while self.sent[i] < n:
-                self._send(stream, i, self.sent[i], md_wm)
-                self.sent[i] += 1
+            bundles.setdefault(self.bundle_out[i], []).extend(
+                (stream, i, q) for q in range(self.sent[i], n)
+            )
+            self.sent[i] = n
+        for b, msgs in bundles.items():
+            self._send_bundle(b, msgs, md_wm)
+        if self.ev_queue:
+            # the events' lossless copies carry the promise too: a lost data message
+            # is then found at once, and with every waiting node among their
+            # receivers no "wm" message is needed
+            self._flush_events({k: md_wm[k] for k in ("w", "wc") if k in md_wm})
+            if promise is not None and promise > self.announced and self.ev_to >= self.wm_to:
+                self.announced = promise
 
-    def _send(self, stream: Any, out_id: str, i: int, extra: dict[str, Any]) -> None:
+    def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
+        """Send messages ``(stream, stream id, seq)`` on dora output ``b`` as one dora
+        message per ``BUNDLE_MAX``. A value's bytes are a numeric numpy array's own
+        buffer or anything else's codec bytes; those up to ``INLINE_MAX`` travel
+        in the metadata (``v``: ``"x"`` and their hex), larger ones as the Arrow
+        payload, zero-copy: the one array itself, or a struct array with a field per
+        value, each a one-element list of its bytes. The watermark promise ``extra``
+        rides on the last dora message (it covers them all)."""
         pa = self.pa
-        v = stream.values[i]
-        md: dict[str, Any] = {"k": stream.keys[i], "t": stream.ts[i], "q": i, **extra}
-        if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
-            md["c"] = "a"
-            md["dt"] = v.dtype.str
-            md["sh"] = ",".join(str(d) for d in v.shape)
-            data = pa.array(np.ascontiguousarray(v).reshape(-1))
-        else:
-            md["c"] = "b"
-            data = pa.array(np.frombuffer(encode(v), dtype=np.uint8))
-        self._out(out_id, data, md)
+        for at in range(0, len(msgs), BUNDLE_MAX):
+            part = msgs[at : at + BUNDLE_MAX]
+            big, sids, ks, ts, qs, cs, dts, shs, vs = [], [], [], [], [], [], [], [], []
+            for stream, i, q in part:
+                v = stream.values[q]
+                if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
+                    cs.append("a")
+                    dts.append(v.dtype.str)
+                    shs.append(",".join(str(d) for d in v.shape))
+                    raw = np.ascontiguousarray(v).reshape(-1).view(np.uint8)
+                    if raw.size <= INLINE_MAX:
+                        vs.append("x" + raw.tobytes().hex())
+                    else:
+                        vs.append("")
+                        big.append(raw)
+                else:
+                    cs.append("b")
+                    dts.append("")
+                    shs.append("")
+                    data = encode(v)
+                    if len(data) <= INLINE_MAX:
+                        vs.append("x" + data.hex())
+                    else:
+                        vs.append("")
+                        big.append(np.frombuffer(data, dtype=np.uint8))
+                sids.append(i)
+                ks.append(stream.keys[q])
+                ts.append(stream.ts[q])
+                qs.append(q)
+            md: dict[str, Any] = {"s": sids, "k": ks, "t": ts, "q": qs, "c": cs, "dt": dts}
+            md["sh"] = shs
+            md["v"] = vs
+            if at + BUNDLE_MAX >= len(msgs):
+                md.update(extra)
+            if not big:
+                payload = self._no_payload
+            elif len(big) == 1:
+                payload = pa.array(big[0])
+            else:
+                kids = [
+                    pa.LargeListArray.from_arrays(self._offsets(r.size), pa.array(r)) for r in big
+                ]
+                payload = pa.StructArray.from_arrays(kids, names=[str(j) for j in range(len(big))])
+            self._out(b, payload, md)
+
+    def _offsets(self, n: int) -> Any:
+        """The offsets ``[0, n]`` of a one-element list array (kept: sizes repeat)."""
+        offs = self._offsets_of.get(n)
+        if offs is None:
+            if len(self._offsets_of) > 256:
+                self._offsets_of.clear()
+            offs = self._offsets_of[n] = self.pa.array(np.array([0, n], dtype=np.int64))
+        return offs
 
     def _log_new(self) -> None:
         """Log the records made since the last call and the messages they output
@@ -296,18 +435,38 @@ class NodeRun:
             w.drop(eng.drops[self.n_drops])
             self.n_drops += 1
 
+    def _payload(self, b: str, value: Any, n: int) -> list[np.ndarray]:
+        """The ``n`` large values' bytes of a bundle's payload (views into dora's
+        buffer; see _send_bundle)."""
+        if n == 0:
+            return []
+        bufs = value.buffers()
+        if n == 1 and len(bufs) == 2 and value.type == self.pa.uint8():
+            data = bufs[1]
+            if data is None:
+                return [_EMPTY]
+            return [np.frombuffer(data, dtype=np.uint8)[value.offset : value.offset + len(value)]]
+        # a struct: its validity, then per value the list's validity and offsets, the
+        # bytes' validity and the bytes
+        if len(bufs) != 1 + 4 * n or value.offset:
+            raise RuntimeError(f"node {self.name}: a malformed message on {b} ({value.type})")
+        out = []
+        for j in range(n):
+            lo, hi = np.frombuffer(bufs[2 + 4 * j], dtype=np.int64, count=2)
+            data = bufs[4 + 4 * j]
+            out.append(np.frombuffer(data, dtype=np.uint8)[lo:hi] if data is not None else _EMPTY)
+        return out
+
     @staticmethod
-    def _value(value: Any, md: dict[str, Any]) -> Any:
-        if md["c"] == "a":
-            arr = value.to_numpy(zero_copy_only=False)
-            dt = np.dtype(md["dt"])
-            if arr.dtype != dt:
-                arr = arr.astype(dt)
-            shape = tuple(int(d) for d in md["sh"].split(",")) if md["sh"] else ()
-            arr = arr.reshape(shape)
+    def _value(raw: np.ndarray, codec: str, dtype: str, shape: str) -> Any:
+        """A message's value from its bytes (a view into dora's buffer) and its
+        ``c``/``dt``/``sh`` metadata: a numeric array as a read-only view of them."""
+        if codec == "a":
+            arr = raw.view(np.dtype(dtype))
+            arr = arr.reshape(tuple(int(d) for d in shape.split(",")) if shape else ())
             arr.flags.writeable = False
             return arr
-        return decode(value.to_numpy(zero_copy_only=False).tobytes())
+        return decode(raw.tobytes())
 
     def _out(self, output: str, data: Any, md: dict[str, Any] | None = None) -> None:
         """Send on a dora output. A failure means this node lost its daemon (its
@@ -355,13 +514,21 @@ class NodeRun:
         return INF if b >= INF else b - 1
 
     def _announce(self, force: bool = False) -> None:
-        """Send this node's watermark on ``wm`` if it moved."""
+        """Send this node's watermark on ``wm`` if it moved (and any queued event)."""
+        if self.ev_queue:
+            self._flush_events()
+        if not self.wm_to:
+            return  # nobody waits on this node
         wm = self._watermark()
         if wm > self.announced or force:
             self.announced = wm
             self._send_wm(wm)
 
     def _send_wm(self, wm: int) -> None:
+        if self.ev_queue:
+            self._flush_events()
+        if not self.wm_to:
+            return  # nobody waits on this node
         counts = [self.n_ev_sent, self.n_fault_sent, *(self.sent[i] for _, i in self.out)]
         self._out("wm", self.pa.array([wm, *counts], type=self.pa.int64()))
 
@@ -429,18 +596,18 @@ class NodeRun:
         stream = self.out_by_id.get(out_id)
         if stream is None:
             return
-        for q in md["q"]:
-            if 0 <= int(q) < self.sent[out_id]:
-                self.resent += 1
-                self._send(stream, out_id, int(q), {})
+        qs = [int(q) for q in md["q"] if 0 <= int(q) < self.sent[out_id]]
+        self.resent += len(qs)
+        if qs:
+            self._send_bundle(self.bundle_out[out_id], [(stream, out_id, q) for q in qs], {})
 
     def _handle(self, ev: dict[str, Any]) -> None:
         kind = ev["type"]
         if kind == "INPUT":
             iid: str = ev["id"]
             md = ev.get("metadata") or {}
-            if iid in self.inputs:
-                self._message(iid, ev["value"], md)
+            if iid in self.bundle_from:
+                self._bundle(iid, ev["value"], md)
             elif iid.startswith("w_"):
                 p = iid[2:]
                 vals = ev["value"].to_pylist()
@@ -456,12 +623,8 @@ class NodeRun:
                 self._apply_wm(p)
             elif iid.startswith("e_"):
                 p = iid[2:]
-                key = int(ev["value"].to_pylist()[0])
-                name = md["n"]
-                self.got_ev[p] += 1
-                if self.subs.get(name) or name in BUILTIN_EVENTS:
-                    self._push_event(key, name)
-                self._apply_wm(p)
+                self._event(p, int(md["i"]), int(ev["value"].to_pylist()[0]), md["n"])
+                self._promise(p, md)
             elif iid.startswith("n_"):
                 self._resend(md)
             elif iid.startswith("f_") and "ready" in md:
@@ -487,19 +650,30 @@ class NodeRun:
             elif self.stop_reason is None:
                 self.stop_reason = "dora stop"
 
-    def _message(self, iid: str, value: Any, md: dict[str, Any]) -> None:
-        stream = self.inputs[iid]
-        q = int(md["q"])
-        if q < len(stream):
-            return  # a resent copy of a message that arrived after all
-        early = self.early[iid]
-        early[q] = (int(md["k"]), int(md["t"]), self._value(value, md))
-        while len(stream) in early:  # append in sequence order (IDs are positions)
-            k, t, v = early.pop(len(stream))
-            i = stream.append(k, t, v)
-            self.got[iid] += 1
-            self._release(stream, i - 1)
-        p = self.producer_of[iid]
+    def _bundle(self, b: str, value: Any, md: dict[str, Any]) -> None:
+        """One dora message of bundle ``b`` (see _send_bundle): its messages appended,
+        then the watermark it carries."""
+        vs = md["v"]
+        big = self._payload(b, value, sum(1 for x in vs if not x))
+        cs, dts, shs = md["c"], md["dt"], md["sh"]
+        at = 0
+        for j, (iid, q, k, t) in enumerate(zip(md["s"], md["q"], md["k"], md["t"], strict=True)):
+            if vs[j]:
+                raw = np.frombuffer(bytes.fromhex(vs[j][1:]), dtype=np.uint8)
+            else:
+                raw = big[at]
+                at += 1
+            if iid in self.inputs:
+                self._message(iid, int(q), int(k), int(t), self._value(raw, cs[j], dts[j], shs[j]))
+        p = self.bundle_from[b]
+        if "ei" in md and p in self.ev_ahead:
+            for i, key, name in zip(md["ei"], md["ek"], md["en"], strict=True):
+                self._event(p, int(i), int(key), name)
+        self._promise(p, md)
+
+    def _promise(self, p: str, md: dict[str, Any]) -> None:
+        """Take the watermark promise a message of node ``p`` carries, if any; apply
+        what can be applied."""
         if "w" in md:
             counts = md["wc"]
             outs = self.outputs_of[p]
@@ -513,19 +687,56 @@ class NodeRun:
             )
         self._apply_wm(p)
 
-    @staticmethod
-    def _release(stream: Any, i: int) -> None:
-        """Move message ``i`` out of dora's shared memory once a newer one arrived: a
-        stream keeps every message, and a pool whose buffers stay referenced fills up
-        (then the producer's next large send fails). The newest stays zero-copy; the
-        copy holds the same bytes (same hash, same trace)."""
-        if i < 0:
-            return
-        v = stream.values[i]
-        if type(v) is np.ndarray and v.nbytes >= SHM_MIN_BYTES and not v.flags.owndata:
-            c = v.copy()
-            c.flags.writeable = False
-            stream.values[i] = c
+    def _message(self, iid: str, q: int, k: int, t: int, v: Any) -> None:
+        stream = self.inputs[iid]
+        if q < len(stream):
+            return  # a resent copy of a message that arrived after all
+        early = self.early[iid]
+        early[q] = (k, t, v)
+        while len(stream) in early:  # append in sequence order (IDs are positions)
+            k, t, v = early.pop(len(stream))
+            stream.append(k, t, v)
+            self.got[iid] += 1
+
+    def _progress(self) -> int:
+        """A tag key no local step still to come is below."""
+        b = min(self.cur_key, self.heap[0][0] if self.heap else INF)
+        return min(b, self._events_bound()) if self.remote_triggered else b
+
+    def _release_inputs(self, copy_backlog: int = 0) -> None:
+        """Move received arrays out of dora's shared memory: a stream keeps every
+        message, and a pool whose buffers stay referenced fills up (then the
+        producer's next large send fails). A message of a ``droppable`` stream that
+        no step still to come can read (a newer one is visible at every such tag) is
+        dropped; any other is copied once a newer one arrived (the copy holds the same
+        bytes: same hash, same trace) — on arrival only past ``copy_backlog`` of
+        them, else after a step, off the path to the next step. The newest stays
+        zero-copy."""
+        progress = -1
+        for iid, stream in self.inputs.items():
+            i, last = self.released[iid], len(stream) - 1
+            if i >= last:
+                continue
+            vals, keys = stream.values, stream.keys
+            if iid in self.droppable:
+                if progress < 0:
+                    progress = self._progress()
+                while i < last and keys[i + 1] <= progress:
+                    v = vals[i]
+                    if type(v) is np.ndarray and v.nbytes >= SHM_MIN_BYTES and not v.flags.owndata:
+                        vals[i] = RELEASED
+                        self.n_freed["dropped"] += 1
+                    i += 1
+            elif last - i > copy_backlog:
+                while i < last:
+                    v = vals[i]
+                    if type(v) is np.ndarray and v.nbytes >= SHM_MIN_BYTES and not v.flags.owndata:
+                        c = v.copy()
+                        c.flags.writeable = False
+                        vals[i] = c
+                        self.n_freed["copied"] += 1
+                    i += 1
+            self.released[iid] = i
 
     def _poll(self, timeout_s: float) -> None:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
@@ -545,6 +756,8 @@ class NodeRun:
         for e in batch:
             if e is not None:
                 self._handle(e)
+        if batch:
+            self._release_inputs(RELEASE_BACKLOG)
         if self.stop_reason is not None:
             raise _Stop
         if self.disconnected is not None:
@@ -617,6 +830,7 @@ class NodeRun:
         }
         status["watermarks"] = {p: self.wm[p] for p in sorted(self.wm)}
         status["nacked"] = self.nacks
+        status["shm_released"] = self.n_freed
         status["resent"] = self.resent
         status["pending_watermarks"] = {p: len(v) for p, v in sorted(self.wm_pending.items())}
         status["dead_inputs"] = sorted(self.dead)
@@ -653,21 +867,26 @@ class NodeRun:
     def _log_dead_inputs(self) -> None:
         """Log what this node received from nodes that died in its last
         ``RESCUE_NS``: a dead node's part loses its unflushed tail (up to its flush
-        interval), so replay finds those messages here (the merge keeps one copy)."""
+        interval), so replay finds those messages here (the merge keeps one copy), as
+        their producer logs them: IDs only for a ``log="ids"`` flow."""
         for iid, stream in sorted(self.inputs.items()):
             p = next((n for n, outs in self.outputs_of.items() if iid in outs), None)
             if p is None or (p not in self.dead and p not in self.lost) or not len(stream):
                 continue
+            full = self.engine.rts[stream.name.rpartition(".")[0]].log_full
             last_t = stream.keys[-1] >> MICRO_BITS
             for i in range(len(stream)):
                 if (stream.keys[i] >> MICRO_BITS) >= last_t - RESCUE_NS:
-                    self.writer.message(stream.message(i), wall_ns())
+                    self.writer.message(stream.message(i), wall_ns(), full=full)
 
     def _loop(self) -> None:
         until_key = self.until_ns << MICRO_BITS
         heap = self.heap
+        polled = False  # a wait just polled: what arrived is handled already
         while True:
-            self._poll(0)
+            if not polled:
+                self._poll(0)
+            polled = True
             key = heap[0][0] if heap else INF
             ebound = self._events_bound()
             if key >= until_key:
@@ -679,6 +898,7 @@ class NodeRun:
                     self._mark_lost_events()
                     if self._events_bound() >= until_key:
                         return
+                    polled = False
                     continue
                 self._poll_until(end)
                 continue
@@ -693,8 +913,10 @@ class NodeRun:
                     continue
                 self._mark_lost_events()
                 if self._events_bound() <= key:
+                    polled = False
                     continue
             self._run_tag(key, t_ns, deadline)
+            polled = False
 
     def _mark_lost_events(self) -> None:
         now = monotonic_ns()
@@ -756,6 +978,7 @@ class NodeRun:
         self.remaining.remove(rt)
         self._send_outputs(self._watermark())
         self._log_new()
+        self._release_inputs()
 
 
 def main(argv: list[str] | None = None) -> int:
