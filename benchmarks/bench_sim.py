@@ -4,7 +4,8 @@
     python benchmarks/bench_sim.py --only sim+mcap --seconds 4 --repeat 1   # one run
 
 All run the same 6-flow multi-rate graph (2 inputs per flow, cheap steps) in the same
-process, interleaved, and the best of ``--repeat`` runs is reported. The baseline is
+process, interleaved, after a 1 s warm-up run of each; each repeat's ratio is taken to
+the baseline run just before it and the median ratio is reported. The baseline is
 the simplest correct-looking dispatcher one would write: a heap of (time, flow), the
 newest value of each input, one tuple step record per step. Targets: sim >= 0.5x
 baseline steps/s with full step records in memory, and >= 0.25x while writing an MCAP
@@ -31,6 +32,7 @@ import argparse
 import gc
 import heapq
 import os
+import statistics
 import tempfile
 import time
 from typing import Any
@@ -120,27 +122,33 @@ def main() -> None:
             n, dt, dc = fn(args.seconds)
             print(f"{args.only}: {n} steps, {dt * 1e3:.1f} ms wall, {dc * 1e3:.1f} ms cpu")
         return
-    best = dict.fromkeys((name for name, _ in RUNS), 0.0)
-    best_cpu = dict.fromkeys((name for name, _ in RUNS), 0.0)
+    for _, fn in RUNS:  # warm up: imports, code paths, the allocator's arenas
+        fn(min(args.seconds, 1.0))
+    rate: dict[str, list[float]] = {name: [] for name, _ in RUNS}
+    rate_cpu: dict[str, list[float]] = {name: [] for name, _ in RUNS}
     steps: dict[str, int] = {}
     for _ in range(args.repeat):
         for name, fn in RUNS:
             gc.collect()
             n, dt, dc = fn(args.seconds)
             steps[name] = n
-            best[name] = max(best[name], n / dt)
-            best_cpu[name] = max(best_cpu[name], n / max(dc, 1e-9))
+            rate[name].append(n / dt)
+            rate_cpu[name].append(n / max(dc, 1e-9))
     print(f"graph: 6 flows at {RATES} Hz, 2 Latest inputs each, {args.seconds:g} s sim time")
-    print(f"{'':10} {'steps':>8} {'steps/s':>12} {'us/step':>8}")
+    print(f"{'':10} {'steps':>8} {'steps/s':>12} {'us/step':>8}   (median of {args.repeat} runs)")
     for name, _ in RUNS:
-        print(f"{name:10} {steps[name]:>8} {best[name]:>12,.0f} {1e6 / best[name]:>8.2f}")
+        med = statistics.median(rate[name])
+        print(f"{name:10} {steps[name]:>8} {med:>12,.0f} {1e6 / med:>8.2f}")
     for name, target in TARGETS.items():
-        ratio = best[name] / best["baseline"]
-        cpu = best_cpu[name] / best_cpu["baseline"]
+        # each repeat's ratio to the baseline run just before it (the same machine state),
+        # and the median of those: a lucky or unlucky baseline run moves one ratio only
+        ratios = [a / b for a, b in zip(rate[name], rate["baseline"], strict=True)]
+        cpu = [a / b for a, b in zip(rate_cpu[name], rate_cpu["baseline"], strict=True)]
+        ratio = statistics.median(ratios)
         verdict = "PASS" if ratio >= target else "FAIL"
         print(
             f"{name} / baseline = {ratio:.2f}x  (target >= {target}x)  {verdict}  "
-            f"(cpu time: {cpu:.2f}x)"
+            f"(runs {min(ratios):.2f}-{max(ratios):.2f}x; cpu time: {statistics.median(cpu):.2f}x)"
         )
 
 
