@@ -19,6 +19,7 @@ import pytest
 import retriever
 import retriever.log as rlog
 from retriever._codec import encode
+from retriever._edges import Stream
 from retriever._program import load_module
 
 HERE = Path(__file__).resolve().parent
@@ -93,14 +94,6 @@ def test_a_version_2_log_is_compact_batches(v2):
     assert "retriever.Message" not in schemas and "retriever.StepRecords" not in schemas
 
 
-class _Stream:
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.keys: list[int] = []
-        self.ts: list[int] = []
-        self.values: list[Any] = []
-
-
 def _u64(values: list[int]) -> bytes:
     return np.array(values, "<u8").tobytes()
 
@@ -134,7 +127,7 @@ def _record_log(monkeypatch: pytest.MonkeyPatch, **bad: Any) -> bytes:
 
     if bad:
         monkeypatch.setattr(_writer._Sink, "_pack_rows", pack_rows)
-    st = _Stream("src.out")
+    st = Stream("src.out")
     out = io.BytesIO()
     w = rlog.LogWriter(out, ir_json="{}", compression="none", background=False)
     w.bind([st], [("src", (), [], st, True)])

@@ -4,9 +4,7 @@ logs" and "A full disk")."""
 
 from __future__ import annotations
 
-import os
 import shutil
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -173,26 +171,6 @@ class Commander(Flow):
 
 
 LIM = JointLimits(lower=[-1.0, -1.0], upper=[1.0, 1.0], max_step=[0.5, 0.5])
-
-
-@pytest.fixture
-def small_disk(tmp_path: Path) -> Any:
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("mounting a tmpfs needs root")
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
-    try:
-        yield mnt
-    finally:
-        subprocess.run(["umount", str(mnt)], check=True)
 
 
 def _full_disk_program(dev: InMemoryActuator) -> Pipeline:

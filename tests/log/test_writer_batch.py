@@ -14,21 +14,7 @@ import retriever
 import retriever.log as rlog
 from retriever import Flow, Latest, Pipeline, Rate, Source
 from retriever._codec import encode, hash_value
-
-
-class _Stream:
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.keys: list[int] = []
-        self.ts: list[int] = []
-        self.values: list[Any] = []
-
-    def append(self, key: int, t_ns: int, value: Any) -> int:
-        self.values.append(value)
-        self.ts.append(t_ns)
-        self.keys.append(key)
-        return len(self.keys) - 1
-
+from retriever._edges import Stream
 
 _SCALARS = (int, float, str, bool, type(None))
 
@@ -58,8 +44,8 @@ def _script(n: int, big: int | None = None) -> list[tuple[int, Any]]:
 
 
 def _write(n: int, *, fast: bool, big: int | None = None) -> tuple[bytes, list[Any]]:
-    streams = [_Stream(f"f{i}.out") for i in (0, 2, 3)]
-    outs: dict[int, _Stream | None] = {0: streams[0], 1: None, 2: streams[1], 3: streams[2]}
+    streams = [Stream(f"f{i}.out") for i in (0, 2, 3)]
+    outs: dict[int, Stream | None] = {0: streams[0], 1: None, 2: streams[1], 3: streams[2]}
     buf = io.BytesIO()
     w = rlog.LogWriter(buf, ir_json="{}", compression="lz4", flush_interval=60.0)
     w.bind(
@@ -132,7 +118,7 @@ def test_record_next_writes_the_file_record_writes(n):
 
 
 def test_record_next_declines_what_it_cannot_take():
-    st = _Stream("a.out")
+    st = Stream("a.out")
     for background in (False, True):
         w = rlog.LogWriter(io.BytesIO(), ir_json="{}", background=background)
         w.bind([st], [("a", (), [], st, True)])

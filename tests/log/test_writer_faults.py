@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import errno
 import io
-import os
-import shutil
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -19,26 +16,6 @@ import retriever.log as rlog
 from retriever import ActuatorFlow, Flow, JointLimits, Latest, Pipeline, Rate, Source
 from retriever._edges import Stream
 from retriever.testing import InMemoryActuator
-
-
-@pytest.fixture
-def small_disk(tmp_path: Path) -> Any:
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("mounting a tmpfs needs root")
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
-    try:
-        yield mnt
-    finally:
-        subprocess.run(["umount", str(mnt)], check=True)
 
 
 def _fill(d: Path) -> None:
