@@ -33,6 +33,17 @@ def _first_diff(a: list[Any], b: list[Any]) -> Any:
     return None if len(a) == len(b) else f"lengths {len(a)} != {len(b)}"
 
 
+def _against(res: Any, sim: Any) -> dict[str, Any]:
+    """A dora run's trace against the sim's: equal, the first difference, steps, late steps."""
+    a, b = _trace(res), _trace(sim)
+    return {
+        "same": a == b,
+        "diff": _first_diff(a, b),
+        "steps": len(a),
+        "late": sum(1 for r in res.steps() if r.late),
+    }
+
+
 def canonical_run(out: str, until: str = "3", deploy: str = "") -> dict[str, Any]:
     log = os.path.join(out, "canonical.mcap")
     events = [(1.2, "teleop_event")]
@@ -44,10 +55,7 @@ def canonical_run(out: str, until: str = "3", deploy: str = "") -> dict[str, Any
     return {
         "kept_all": res.kept_all,
         "counts_same": res.counts == sim.counts,
-        "same": _trace(res) == _trace(sim),
-        "diff": _first_diff(_trace(res), _trace(sim)),
-        "steps": len(_trace(res)),
-        "late": sum(1 for r in res.steps() if r.late),
+        **_against(res, sim),
         "replay_steps": rep.steps,
         "divergences": len(rep.divergences),
         "log": log,
@@ -91,8 +99,7 @@ def _safety(out: str, until: float, **kw: Any) -> dict[str, Any]:
         "arm_late": sum(1 for r in arm if r.late),
         "counter_steps": len(list(res.steps("counter"))),
         "nodes": res.stats["nodes"],
-        "same": _trace(res) == _trace(sim),
-        "diff": _first_diff(_trace(res), _trace(sim)),
+        **_against(res, sim),
         "divergences": len(replay(log, flows.build(marker, **kw)).divergences),
     }
 
@@ -148,10 +155,7 @@ def frames_run(out: str) -> dict[str, Any]:
     res = flows.build_frames(FRAME).run(backend="dora", until=2.0, log=log, max_wait=1.0)
     sim = flows.build_frames(FRAME).run(until=2.0)
     return {
-        "same": _trace(res) == _trace(sim),
-        "diff": _first_diff(_trace(res), _trace(sim)),
-        "steps": len(_trace(res)),
-        "late": sum(1 for r in res.steps() if r.late),
+        **_against(res, sim),
         "nodes": {n: s["ended"] for n, s in res.stats["nodes"].items()},
         "divergences": len(replay(log, flows.build_frames(FRAME)).divergences),
     }
@@ -164,10 +168,8 @@ def renders_run(out: str) -> dict[str, Any]:
     res = flows.build_renders(FRAME).run(backend="dora", until=2.0, log=log, max_wait=1.0)
     sim = flows.build_renders(FRAME).run(until=2.0)
     return {
-        "same": _trace(res) == _trace(sim),
-        "diff": _first_diff(_trace(res), _trace(sim)),
+        **_against(res, sim),
         "checks": [m.value for m in res.messages("render_check.out")][:3],
-        "late": sum(1 for r in res.steps() if r.late),
         "nodes": {n: s["ended"] for n, s in res.stats["nodes"].items()},
         "released": res.stats["nodes"]["render_check"]["shm_released"],
         "received": {s: n for s, (n, _) in res.stats["nodes"]["render_check"]["received"].items()},
@@ -213,9 +215,7 @@ def let_run(out: str) -> dict[str, Any]:
     res = flows.build_let().run(backend="dora", until=2.0, log=log)
     sim = flows.build_let().run(until=2.0)
     return {
-        "same": _trace(res) == _trace(sim),
-        "diff": _first_diff(_trace(res), _trace(sim)),
-        "late": sum(1 for r in res.steps() if r.late),
+        **_against(res, sim),
         "steps": {n: c["steps"] for n, c in res.counts.items()},
         "divergences": len(replay(log, flows.build_let()).divergences),
     }
