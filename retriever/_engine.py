@@ -931,8 +931,13 @@ class Engine:
         self.log_next = None  # a writer bound anew is first given a record with record()
 
     # -- records kept in memory (run(keep=...), docs/design.md §7) ---------------------
-    #: records between compactions of a run that does not keep everything
+    #: records between compactions of a run that does not keep everything (at most)
     COMPACT = 10_000
+    #: ... and fewer when the messages a window frees are large: a window's freed
+    #: values aim at this many bytes (array ``nbytes``), with at least ``COMPACT_MIN``
+    #: records per window
+    COMPACT_BYTES = 64 << 20
+    COMPACT_MIN = 256
     #: records kept past the last N of ``keep="last:N"`` (and always): tag order may
     #: differ a little from execution order, and the log writer may still read them
     TAIL = 1024
@@ -943,7 +948,9 @@ class Engine:
         n = self.keep_n
         self.tail = 0 if n is None else n + self.TAIL
         #: a backend calls :meth:`compact` once ``len(raw)`` reaches this
-        self.compact_at = sys.maxsize if n is None else self.tail + self.COMPACT
+        # the first window is short: its freed bytes size the next ones (_window)
+        self.window = self.COMPACT_MIN
+        self.compact_at = sys.maxsize if n is None else self.tail + self.window
         self.raw_dropped = 0  # records dropped from the front of ``raw``
         self.late_dropped = [0] * len(self.rt_list)  # of those, with late inputs
         #: per flow, per port: the lowest stream index any later step of it may read
@@ -968,20 +975,20 @@ class Engine:
         keeps, and (c) the stream's newest message.
 
         ``wait_writer`` (the sim: virtual time can wait): when the log writer is more
-        than :attr:`COMPACT` records behind, wait until it has written everything, so
-        its queue does not hold the run's records instead."""
+        than a window (:meth:`_window`) of records behind, wait until it has written
+        everything, so its queue does not hold the run's records instead."""
         raw = self.raw
         n = len(raw)
         tail = self.tail
         if self.writer is not None:
             depth = self.writer.statistics()["queue_depth"]
-            if wait_writer and depth > self.COMPACT:
+            if wait_writer and depth > self.window:
                 self.writer.flush()
                 depth = self.writer.statistics()["queue_depth"]
             tail = max(tail, depth + self.TAIL)
         cut = n - tail
         if cut <= 0:
-            self.compact_at = n + self.COMPACT
+            self.compact_at = n + self.window
             return []
         self._advance_readers(n)
         dropped = raw[:cut]
@@ -992,9 +999,19 @@ class Engine:
         for r in dropped:
             if r[R.late] is not None:
                 late[r[R.flow]] += 1
-        self._free_streams()
-        self.compact_at = len(raw) + self.COMPACT
+        freed = self._free_streams()
+        self.window = self._window(freed, cut)
+        self.compact_at = len(raw) + self.window
         return dropped
+
+    def _window(self, freed_bytes: int, records: int) -> int:
+        """Records until the next compaction: :attr:`COMPACT`, or fewer so that a
+        window of records like the last one frees about :attr:`COMPACT_BYTES` (a camera's
+        frames would otherwise stay in memory for up to 10 000 records)."""
+        if freed_bytes <= 0:
+            return self.COMPACT
+        per_record = freed_bytes / max(records, 1)
+        return max(self.COMPACT_MIN, min(self.COMPACT, int(self.COMPACT_BYTES / per_record)))
 
     def _advance_readers(self, n: int) -> None:
         """Raise each port's read mark to the lowest index of the newest selection of
@@ -1027,7 +1044,8 @@ class Engine:
                 if low is not None and low > marks[k]:
                     marks[k] = low
 
-    def _free_streams(self) -> None:
+    def _free_streams(self) -> int:
+        """Free what no step can read again; the bytes of the arrays freed."""
         held: dict[str, int] = {}  # stream -> lowest output index of a record in memory
         want = len(self.streams)
         for r in self.raw:
@@ -1041,6 +1059,7 @@ class Engine:
             if len(held) == want:
                 break
         lo = self._read_lo
+        freed = 0
         for name, s in self.streams.items():
             top = len(s) - 1
             top = min(top, held.get(name, top))
@@ -1048,10 +1067,12 @@ class Engine:
                 top = min(top, lo[f][k])
             a = self._freed[name]
             if top > a:
+                freed += sum(v.nbytes for v in s.values[a:top] if type(v) is np.ndarray)
                 s.values[a:top] = [None] * (top - a)
                 s.keys[a:top] = [-1] * (top - a)
                 s.ts[a:top] = [-1] * (top - a)
                 self._freed[name] = top
+        return freed
 
     def trace(self) -> Trace:
         return Trace(self.rt_list, self.raw, self.streams, self.start_wall, self.keep_n)

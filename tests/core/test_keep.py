@@ -11,6 +11,7 @@ import json
 import subprocess
 import sys
 import textwrap
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -437,3 +438,41 @@ def test_every_sim_loop_compacts_the_same(
     last = build().run(until=20.0, keep="last:25")
     assert [r.trace_key() for r in last.steps()] == full.trace()[-25:]
     assert last.counts == full.counts
+
+
+class Frames(Source):
+    def step(self, inp: Any) -> np.ndarray:
+        return np.full(100_000, self.tick % 256, np.uint8)  # 100 KB
+
+
+class Follow(Flow):
+    def step(self, inp: Any) -> int:
+        (frame,) = inp
+        return 0 if frame is None else int(frame[0])
+
+
+def _frames_peak(tmp_path: Path, compact_bytes: int, monkeypatch: pytest.MonkeyPatch) -> int:
+    monkeypatch.setattr(Engine, "COMPACT_BYTES", compact_bytes)
+    with Pipeline("Frames") as pipe:
+        (Frames() @ Rate(hz=30)).then(Follow() @ Rate(hz=1000), sync=Latest())
+    tracemalloc.start()
+    try:
+        res = pipe.run(until=20.0, keep="none", log=str(tmp_path / f"f{compact_bytes}.mcap"))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert res.counts["frames"]["steps"] == 600
+    return peak
+
+
+def test_large_messages_shorten_the_compaction_window(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """3 MB/s of frames among 1000 records/s: a count-only window (10 000 records) and
+    the log writer's queue behind it hold ~10 s of frames; a window sized by the bytes
+    it frees (2 MB here) holds well under 2 s."""
+    by_bytes = _frames_peak(tmp_path, 2 << 20, monkeypatch)
+    by_count = _frames_peak(tmp_path, 1 << 40, monkeypatch)
+    # 60 MB of frames in all; the window's 2 MB, the last 1024 records' frames and the
+    # writer's queue (waited for once a window behind) stay
+    assert by_bytes < 25e6 and 3 * by_bytes < by_count, (by_bytes, by_count)
