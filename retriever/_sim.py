@@ -288,7 +288,8 @@ def run_sim(
             "run: the sim backend runs in its own virtual time and takes no clock; "
             "pass clock= to a live backend (backend='trio')"
         )
-    if log is None:
+
+    def runner(writer: Any = None) -> SimRunner:
         return SimRunner(
             pipe,
             ir,
@@ -297,23 +298,17 @@ def run_sim(
             events=events,
             semantics=semantics,
             on_error=on_error,
+            writer=writer,
             keep=keep,
-        ).run()
+        )
+
+    if log is None:
+        return runner().run()
     with open_log(
         log, ir, seed=seed, semantics=semantics, backend="sim", until=until, options=log_options
     ) as w:
-        runner = SimRunner(
-            pipe,
-            ir,
-            until=until,
-            seed=seed,
-            events=events,
-            semantics=semantics,
-            on_error=on_error,
-            writer=w,
-            keep=keep,
-        )
-        runner.supervisor.add_listener(w.fault)
-        res = runner.run()
+        sim = runner(w)
+        sim.supervisor.add_listener(w.fault)
+        res = sim.run()
     res.log_path = str(log)
     return res

@@ -729,16 +729,16 @@ class _Sink:
                 f"cannot serialize the step record of flow index {bad[0]} tick {bad[1]}: {e}",
                 dropped=len(recs) if all(ok) else ok.count(False),
             ) from e
-        data = self._layout + body
         log_time = min(map(_third, recs)) >> MICRO_BITS  # the earliest tag
-        wall = min(wss)
-        seq = self._batches
+        self._add_batch(fmt.SCHEMA_STEP_ROWS, log_time, min(wss), self._layout + body, len(recs))
+
+    def _add_batch(self, schema: str, log_time: int, wall: int, data: bytes, n: int) -> None:
+        """Write one batch of ``n`` step records (the next batch seq); a failure loses
+        all ``n``."""
         try:
-            self._add(
-                "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEP_ROWS, log_time, wall, seq, data, len(recs)
-            )
+            self._add("steps", fmt.TOPIC_STEPS, schema, log_time, wall, self._batches, data, n)
         except Exception as e:
-            raise _BatchLost(e, len(recs)) from e
+            raise _BatchLost(e, n) from e
         self._batches = (self._batches + 1) & 0xFFFFFFFF
 
     def _pack_rows(
@@ -796,16 +796,9 @@ class _Sink:
                 f"cannot serialize the step record of flow {bad[0]!r} tick {bad[1]}: {e}",
                 dropped=len(rows) - len(good),
             ) from e
-        log_time = min(r[2][0] for r in rows)
-        wall = min(r[8] for r in rows)
-        seq = self._batches
-        try:
-            self._add(
-                "steps", fmt.TOPIC_STEPS, fmt.SCHEMA_STEPS, log_time, wall, seq, data, len(rows)
-            )
-        except Exception as e:
-            raise _BatchLost(e, len(rows)) from e
-        self._batches = (self._batches + 1) & 0xFFFFFFFF
+        self._add_batch(
+            fmt.SCHEMA_STEPS, min(r[2][0] for r in rows), min(r[8] for r in rows), data, len(rows)
+        )
 
     def flush(self) -> None:
         self._emit_records()
