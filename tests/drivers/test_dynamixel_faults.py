@@ -215,12 +215,19 @@ def test_unplug_mid_live_run_faults_stops_and_does_not_hang(tmp_path: Path) -> N
     assert took < 3.0
     driver_faults = [f for f in res.faults if f.kind in ("driver", "command")]
     assert driver_faults and "link lost" in driver_faults[0].cause
-    assert driver_faults[0].tag[0] >= round(0.3 * 1e9)
+    # after the unplug: the step that faulted ended after the pull's step began (its
+    # tick may be the one before 0.3 s, when that step was still waiting for a reply)
+    (pulled,) = [r for r in res.steps("pull") if r.tag[0] == round(0.3 * 1e9)]
+    faulted = [r for r in res.steps() if r.tag == driver_faults[0].tag and r.flow != "pull"]
+    assert faulted and max(r.wall_end for r in faulted) >= pulled.wall_start, faulted
+    assert driver_faults[0].tag[0] >= round(0.3 * 1e9) - 2 * 10_000_000  # 2 state periods
     # The safe action was attempted (it cannot reach servos whose bus is gone) ...
     st = d.statistics()
     assert st["safe_stops"] == 1 and st["safe_stop_failures"] == 1
-    # ... and the supervisor latched: no command tick ran after the fault.
-    later = [r for r in res.steps("arm_cmd") if r.tag > driver_faults[0].tag]
+    # ... and the supervisor latched: no command tick that began after the faulted
+    # step ended ran (a tick of a later tag may have begun before the latch)
+    latched = max(r.wall_end for r in faulted)
+    later = [r for r in res.steps("arm_cmd") if r.wall_start > latched]
     assert later and all(r.skipped == "safety_latched" for r in later)
     assert any("link lost" in f.cause for f in retriever.log.open(log).faults())
     states = [m.value for m in res.messages("arm_state.out")]
