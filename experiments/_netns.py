@@ -11,6 +11,7 @@ dora daemons wants them gone with it). Needs root (as CI runs).
 
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import subprocess
@@ -59,3 +60,12 @@ def run_isolated(
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
         return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+def backend_list(ap: argparse.ArgumentParser, text: str, known: Sequence[str]) -> list[str]:
+    """``--backends a,b``: the names, or a usage error naming the first unknown one."""
+    backends = [b for b in text.split(",") if b]
+    bad = [b for b in backends if b not in known]
+    if bad:
+        ap.error(f"unknown backend {bad[0]!r}; expected some of {', '.join(known)}")
+    return backends

@@ -351,10 +351,7 @@ def main() -> None:
     ap.add_argument("--backends", default=",".join(BACKENDS))
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    backends = [b for b in args.backends.split(",") if b]
-    bad = [b for b in backends if b not in BACKENDS]
-    if bad:
-        ap.error(f"unknown backend {bad[0]!r}; expected some of {', '.join(BACKENDS)}")
+    backends = _netns.backend_list(ap, args.backends, BACKENDS)
     if args.runs < 1:
         ap.error(f"--runs must be >= 1, got {args.runs}")
     args.out.mkdir(parents=True, exist_ok=True)

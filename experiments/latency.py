@@ -325,10 +325,7 @@ def main() -> None:
     ap.add_argument("--sizes", help=argparse.SUPPRESS)  # the isolated child's sizes
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    backends = [b for b in args.backends.split(",") if b]
-    bad = [b for b in backends if b not in BACKENDS]
-    if bad:
-        ap.error(f"unknown backend {bad[0]!r}; expected some of {', '.join(BACKENDS)}")
+    backends = _netns.backend_list(ap, args.backends, BACKENDS)
     if args.trials is not None and args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
     if args.rounds < 1:

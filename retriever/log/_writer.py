@@ -300,12 +300,7 @@ class _Sink:
         """Close this part (a complete MCAP file) and continue in the next one, which
         starts with the same header (``part`` = its number)."""
         self._split_due = False
-        self._emit_records()
-        self._emit_steps()
-        self._w.finish()
-        self._stream.flush()
-        if self._fd is not None:
-            os.fsync(self._fd)
+        self._close_part()
         assert self._path is not None
         path = part_path(self._path, len(self.parts))
         stream = open(path, "wb")  # noqa: SIM115 - closed at the next part or by close()
@@ -818,13 +813,17 @@ class _Sink:
         if split is not None and split[0] == "bytes" and self.file_bytes >= split[1]:
             self.rotate()  # chunks reach the file at flushes
 
-    def finish(self) -> None:
+    def _close_part(self) -> None:
+        """Write what is batched and the summary, and sync the file."""
         self._emit_records()
         self._emit_steps()
         self._w.finish()
         self._stream.flush()
         if self._fd is not None:
             os.fsync(self._fd)
+
+    def finish(self) -> None:
+        self._close_part()
         self.flushes += 1
         self.records_flushed = self.records
         self.file_bytes = self._stream.tell()

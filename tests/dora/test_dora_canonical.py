@@ -9,6 +9,14 @@ from pathlib import Path
 from .conftest import ROOT, env, run_private, scenario
 
 
+def cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    """``retriever ARGS`` in this namespace (reading a log needs no private one)."""
+    return subprocess.run(
+        [sys.executable, "-m", "retriever._cli", *args],
+        capture_output=True, text=True, env=env(), cwd=ROOT, timeout=timeout, check=False,
+    )  # fmt: skip
+
+
 def test_canonical_on_dora_one_node_per_flow_gives_the_sim_trace(tmp_path) -> None:
     r = scenario("canonical", str(tmp_path), "3")
     assert r["nodes"] == sorted(
@@ -28,23 +36,12 @@ def test_canonical_on_dora_one_node_per_flow_gives_the_sim_trace(tmp_path) -> No
     assert r["steps"] > 700
     assert r["divergences"] == 0 and r["replay_steps"] > 600
     assert r["yaml"]  # the dataflow is kept next to the log
-    info = subprocess.run(
-        [sys.executable, "-m", "retriever._cli", "log", "info", r["log"]],
-        capture_output=True,
-        text=True,
-        env=env(),
-        cwd=ROOT,
-        timeout=60,
-        check=False,
-    )
+    info = cli("log", "info", r["log"])
     assert info.returncode == 0, info.stderr
     assert "backend dora" in info.stdout
     assert "controller_flow     200 Hz                600" in info.stdout
     png = tmp_path / "timeline.png"
-    tl = subprocess.run(
-        [sys.executable, "-m", "retriever._cli", "log", "timeline", r["log"], "-o", str(png)],
-        capture_output=True, text=True, env=env(), cwd=ROOT, timeout=120, check=False,
-    )  # fmt: skip
+    tl = cli("log", "timeline", r["log"], "-o", str(png), timeout=120)
     assert tl.returncode == 0, tl.stderr
     assert "7 lanes, 729 steps" in tl.stdout and png.stat().st_size > 10_000
 
@@ -71,15 +68,7 @@ def test_retriever_run_backend_dora_with_grouped_nodes(tmp_path) -> None:
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.startswith("Agent: ")
     assert "(backend=dora, seed=0)" in done.stdout.splitlines()[0]
-    rep = subprocess.run(
-        [sys.executable, "-m", "retriever._cli", "replay", str(log)],
-        capture_output=True,
-        text=True,
-        env=env(),
-        cwd=ROOT,
-        timeout=60,
-        check=False,
-    )
+    rep = cli("replay", str(log))
     assert rep.returncode == 0, rep.stdout + rep.stderr
     assert "0 divergences" in rep.stdout
     nodes = (tmp_path / "run.mcap.dora" / "dataflow.yml").read_text()
