@@ -202,4 +202,7 @@ def small_disk(tmp_path: Path) -> Any:
     try:
         yield mnt
     finally:
-        subprocess.run(["umount", str(mnt)], check=True)
+        busy = subprocess.run(["umount", str(mnt)], capture_output=True, check=False)
+        if busy.returncode != 0:  # detach it anyway: a mount left behind breaks later runs
+            subprocess.run(["umount", "-l", str(mnt)], check=True)
+            raise AssertionError(f"the test left a file open on {mnt}")

@@ -239,14 +239,18 @@ def test_a_full_disk_counts_what_it_lost(small_disk):
     w.bind([st], [("src", (), [], st, True)])
     rng = np.random.default_rng(0)
     n = 0
-    with pytest.raises(LogError, match="No space left on device"):
-        for k in range(100_000):
-            st.append(k << 20, k, rng.integers(0, 255, 512, dtype=np.uint8))
-            rec = (0, k, k << 20, None, (), k, None, None, k, None)
-            n += 1
-            w.record(rec, k, (retriever._codec.encode(st.values[k]),))
-    assert w.take_error() is not None
-    w.close()  # no LogError again: the error was taken
+    try:
+        with pytest.raises(LogError, match="No space left on device"):
+            for k in range(100_000):
+                st.append(k << 20, k, rng.integers(0, 255, 512, dtype=np.uint8))
+                rec = (0, k, k << 20, None, (), k, None, None, k, None)
+                n += 1
+                w.record(rec, k, (retriever._codec.encode(st.values[k]),))
+            # the loop may outrun the writer thread: its error then surfaces here
+            w.flush()
+        assert w.take_error() is not None
+    finally:
+        w.close()  # no LogError again: the error was taken (and the tmpfs can go)
     stats = w.statistics()
     r = rlog.open(small_disk / "w.mcap")
     held = r.step_count() + len(list(r.messages(values=False)))
