@@ -107,7 +107,9 @@ def test_replay_takes_the_same_memory_for_a_log_ten_times_longer(
     assert rep_s.ok and rep_l.ok, (rep_s.summary(), rep_l.summary())
     assert rep_l.steps > 9 * rep_s.steps
     assert rep_l.held_peak <= rep_s.held_peak + 2
-    assert long - short < 0.2 * short, (short, long)
+    # The index grows by a summary per chunk (about 3 KB each: ~0.5 MB more here, 20-25 %
+    # of the short peak); an entry per record grew it 3.7x (5.1 -> 18.8 MB)
+    assert long - short < 0.4 * short, (short, long)
 
 
 def test_read_back_of_a_keep_none_run_equals_the_kept_run(
