@@ -140,10 +140,12 @@ def edge_latency(
     mode: str = "trigger",
     warm: int = WARMUP,
 ) -> list[float]:
-    """``n`` latencies (us) of ``size`` B messages at ``hz``, after ``warm`` 8 B ones."""
+    """``n`` latencies (us) of ``size`` B messages at ``hz``, after ``warm`` 8 B ones
+    and ``WARMUP`` of ``size`` B (not counted, as every baseline here drops its first
+    ``WARMUP``: the first large messages of a run map fresh shared memory)."""
     pipe, _prod, cons = edge_pipeline(size, hz, mode, warm)
-    res = pipe.run(backend=backend, until=(n + warm) / hz)
-    return edge_samples(res, cons, warm)
+    res = pipe.run(backend=backend, until=(n + warm + WARMUP) / hz)
+    return edge_samples(res, cons, warm + WARMUP)
 
 
 def channel_latency(size: int, n: int, hz: float = 200) -> list[float]:

@@ -23,6 +23,7 @@ number travel in dora metadata.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import json
 import os
@@ -31,6 +32,7 @@ import sys
 import traceback
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from ._clocks import Rate
@@ -51,6 +53,8 @@ _POLL_S = 0.005
 RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 500_000_000
 SEND_RETRY_NS = 50_000_000
+SWITCH_INTERVAL_S = 0.0005
+CTRL_DEFER_NS = 2_000_000  # the lossless copies of control data carried (_send_outputs)
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
 BUNDLE_MAX = 64  # messages per dora message
 INLINE_MAX = 256  # values up to this many bytes travel in the metadata (as hex)
@@ -72,6 +76,112 @@ class _Released:
 
 RELEASED = _Released()
 _EMPTY = np.zeros(0, dtype=np.uint8)
+
+
+#: what the last dora message of a bundle carries besides its messages: the watermark
+#: promise (the watermark and the message counts it covers) and the step's events,
+#: flat ``index, key, name`` triples
+Extra = tuple[int | None, list[int] | None, list[Any] | None]
+NO_EXTRA: Extra = (None, None, None)
+
+
+def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tuple[Any, str]:
+    """One dora message of messages ``(stream, stream id, seq)``: its Arrow payload and
+    its one metadata entry ``h``. ``h`` is the hex of a msgpack array ``[rows, w, wc,
+    evs]`` (one metadata string: dora converts and copies each metadata entry on every
+    hop, so a dozen of them cost more than the rest of the message), a row ``[stream
+    id, seq, tag key, event time ns, dtype, shape, inline]`` per message. A numeric
+    numpy array travels as its own bytes (``dtype`` is its ``dtype.str``, ``shape`` a
+    list), anything else as its codec bytes (``dtype`` ``""``). Values up to
+    ``INLINE_MAX`` bytes are ``inline``; larger ones (``inline`` nil) are the payload,
+    zero-copy: the one array itself, or a struct array with a field per value, each a
+    one-element list of its bytes."""
+    rows: list[tuple[Any, ...]] = []
+    big: list[np.ndarray] = []
+    for stream, i, q in msgs:
+        v = stream.values[q]
+        if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
+            raw = np.ascontiguousarray(v).reshape(-1).view(np.uint8)
+            dt, shape = v.dtype.str, v.shape
+            if raw.size <= INLINE_MAX:
+                inline: bytes | None = raw.tobytes()
+            else:
+                inline = None
+                big.append(raw)
+        else:
+            data = encode(v)
+            dt, shape = "", None
+            if len(data) <= INLINE_MAX:
+                inline = data
+            else:
+                inline = None
+                big.append(np.frombuffer(data, dtype=np.uint8))
+        rows.append((i, q, stream.keys[q], stream.ts[q], dt, shape, inline))
+    head = msgpack.packb((rows, *extra)).hex()
+    if not big:
+        return _empty_payload(pa), head
+    if len(big) == 1:
+        return pa.array(big[0]), head
+    kids = [pa.LargeListArray.from_arrays(_offsets(pa, r.size), pa.array(r)) for r in big]
+    return pa.StructArray.from_arrays(kids, names=[str(j) for j in range(len(big))]), head
+
+
+@functools.cache
+def _empty_payload(pa: Any) -> Any:
+    return pa.array(_EMPTY)
+
+
+@functools.lru_cache(maxsize=256)
+def _offsets(pa: Any, n: int) -> Any:
+    """The offsets ``[0, n]`` of a one-element list array (kept: sizes repeat)."""
+    return pa.array(np.array([0, n], dtype=np.int64))
+
+
+def unpack_bundle(value: Any, head: str) -> tuple[list[tuple[str, int, int, int, Any]], Extra]:
+    """The messages ``(stream id, seq, tag key, event time ns, value)`` of one dora
+    message of a bundle (see :func:`pack_bundle`), and what else it carries. A numeric
+    array is a read-only view of the received buffer (no copy)."""
+    rows, w, wc, evs = msgpack.unpackb(bytes.fromhex(head))
+    big = _payload(value, sum(1 for r in rows if r[6] is None))
+    out = []
+    at = 0
+    for iid, q, k, t, dt, shape, inline in rows:
+        if inline is None:
+            raw = big[at]
+            at += 1
+            if dt:
+                arr = raw.view(dt).reshape(shape)
+                arr.flags.writeable = False
+                out.append((iid, q, k, t, arr))
+            else:
+                out.append((iid, q, k, t, decode(raw.tobytes())))
+        elif dt:  # a read-only view of the bytes
+            out.append((iid, q, k, t, np.frombuffer(inline, dtype=dt).reshape(shape)))
+        else:
+            out.append((iid, q, k, t, decode(inline)))
+    return out, (w, wc, evs)
+
+
+def _payload(value: Any, n: int) -> list[np.ndarray]:
+    """The ``n`` large values' bytes of a bundle's payload (views into dora's buffer)."""
+    if n == 0:
+        return []
+    bufs = value.buffers()
+    if n == 1 and len(bufs) == 2 and str(value.type) == "uint8":
+        data = bufs[1]
+        if data is None:
+            return [_EMPTY]
+        return [np.frombuffer(data, dtype=np.uint8)[value.offset : value.offset + len(value)]]
+    # a struct: its validity, then per value the list's validity and offsets, the
+    # bytes' validity and the bytes
+    if len(bufs) != 1 + 4 * n or value.offset:
+        raise RuntimeError(f"a malformed dora message: {n} large values in a {value.type}")
+    out = []
+    for j in range(n):
+        lo, hi = np.frombuffer(bufs[2 + 4 * j], dtype=np.int64, count=2)
+        data = bufs[4 + 4 * j]
+        out.append(np.frombuffer(data, dtype=np.uint8)[lo:hi] if data is not None else _EMPTY)
+    return out
 
 
 class _Stop(Exception):
@@ -162,8 +272,6 @@ class NodeRun:
         # producer logs IDs only), the others copied once a newer message arrived.
         self.released = dict.fromkeys(self.inputs, 0)
         self.n_freed = {"dropped": 0, "copied": 0}
-        self._offsets_of: dict[int, Any] = {}
-        self._no_payload = pa.array(np.zeros(0, dtype=np.uint8))
         readers: dict[str, list[Any]] = {i: [] for i in self.inputs}
         stream_iid = {id(st): i for i, st in self.inputs.items()}
         for rt in self.local:
@@ -202,6 +310,16 @@ class NodeRun:
         self.ev_ahead: dict[str, set[int]] = {p: set() for p in me["events_from"]}
         self.ev_queue: list[tuple[int, int, str]] = []  # (index, key, name) to send
         self.ev_to = {n for n, d in wired["nodes"].items() if name in d["events_from"]}
+        # the nodes that hear this node's control outputs, and those each bundle reaches
+        self.ctrl_to = self.ev_to | self.wm_to
+        self.bundle_to = {
+            b: {n for n, d in wired["nodes"].items() if set(d["inputs"]) & set(ss)}
+            for b, ss in me["bundles"].items()
+        }
+        # lossless copies of what data messages carried, due at ``ctrl_due`` (0: none)
+        self.ev_copies: list[tuple[int, int, str]] = []
+        self.ctrl_promise: tuple[int, list[int]] = (-1, [])
+        self.ctrl_due = 0
         self.events_from = list(me["events_from"])
         self.outputs_of = {n: d["outputs"] for n, d in wired["nodes"].items()}
         self.producer_of = {i: n for n, outs in self.outputs_of.items() for i in outs}
@@ -283,14 +401,32 @@ class NodeRun:
             self.n_ev_sent += 1
 
     def _flush_events(self, promise: dict[str, Any] | None = None) -> None:
-        """Send the queued events on ``ev`` (the lossless path), the last one with
+        """Send the queued events on ``ev`` (the lossless path) in one message, with
         ``promise`` (a watermark and its counts) if given."""
+        if self.ctrl_due:
+            self._flush_copies()
         queue, self.ev_queue = self.ev_queue, []
-        for n, (i, key, name) in enumerate(queue, 1):
-            md: dict[str, Any] = {"n": name, "i": i}
-            if promise and n == len(queue):
-                md.update(promise)
-            self._out("ev", self.pa.array([key], type=self.pa.int64()), md)
+        self._send_events(queue, promise)
+
+    def _send_events(
+        self, queue: list[tuple[int, int, str]], promise: dict[str, Any] | None
+    ) -> None:
+        if not queue:
+            return
+        md: dict[str, Any] = {"i": [e[0] for e in queue], "n": [e[2] for e in queue]}
+        if promise:
+            md.update(promise)
+        self._out("ev", self.pa.array([e[1] for e in queue], type=self.pa.int64()), md)
+
+    def _flush_copies(self) -> None:
+        """Send the lossless copies of what the data messages already carried (their
+        events, the watermark promise); see _send_outputs."""
+        self.ctrl_due = 0
+        w, wc = self.ctrl_promise
+        queue, self.ev_copies = self.ev_copies, []
+        self._send_events(queue, {"w": w, "wc": wc})
+        if self.wm_to and not (queue and self.ev_to >= self.wm_to):
+            self._out("wm", self.pa.array([w, *wc], type=self.pa.int64()))
 
     def _event(self, p: str, i: int, key: int, name: str) -> None:
         """Event number ``i`` of node ``p`` (at tag ``key``), once however often it comes."""
@@ -313,23 +449,26 @@ class NodeRun:
     # -- messages ------------------------------------------------------------------------
     def _send_outputs(self, promise: int | None = None) -> None:
         """Send the local outputs remote nodes consume that are not sent yet, then the
-        queued events. With ``promise`` (the watermark as of now), each carries it with
-        the message counts it covers, so a consumer need not wait for a separate
-        ``wm`` message. The events ride along with the outputs too (``ei``/``ek``/
-        ``en``): a consumer triggered by one then has all it needs in one message."""
+        queued events. With ``promise`` (the watermark as of now), the data carries it
+        with the message counts it covers, and the events ride along too, so a consumer
+        (even one triggered by such an event) has all it needs in one message.
+
+        The lossless copies of both (events on ``ev``, the watermark on ``wm``: the data
+        path can drop) follow ``CTRL_DEFER_NS`` later when the data reached every node
+        that hears this node's control outputs, not while those nodes are handling the
+        data: a second message at once would compete with them for the CPU, and a
+        consumer that lost the data learns of it that much later (it asks again)."""
         new = [(stream, i) for stream, i in self.out if self.sent[i] < len(stream)]
         if not new:
             if self.ev_queue:
                 self._flush_events()
             return
-        md_wm: dict[str, Any] = {}
+        w = wc = evs = None
         if promise is not None:
-            counts = [self.n_ev_sent, self.n_fault_sent, *(len(stream) for stream, _ in self.out)]
-            md_wm = {"w": promise, "wc": counts}
+            w = promise
+            wc = [self.n_ev_sent, self.n_fault_sent, *(len(stream) for stream, _ in self.out)]
         if self.ev_queue:
-            md_wm["ei"] = [e[0] for e in self.ev_queue]
-            md_wm["ek"] = [e[1] for e in self.ev_queue]
-            md_wm["en"] = [e[2] for e in self.ev_queue]
+            evs = [x for e in self.ev_queue for x in e]
         bundles: dict[str, list[tuple[Any, str, int]]] = {}
         for stream, i in new:
             n = len(stream)
@@ -337,78 +476,32 @@ class NodeRun:
                 (stream, i, q) for q in range(self.sent[i], n)
             )
             self.sent[i] = n
+        reached: set[str] = set()
         for b, msgs in bundles.items():
-            self._send_bundle(b, msgs, md_wm)
-        if self.ev_queue:
-            # the events' lossless copies carry the promise too: a lost data message
-            # is then found at once, and with every waiting node among their
-            # receivers no "wm" message is needed
-            self._flush_events({k: md_wm[k] for k in ("w", "wc") if k in md_wm})
-            if promise is not None and promise > self.announced and self.ev_to >= self.wm_to:
-                self.announced = promise
+            self._send_bundle(b, msgs, (w, wc, evs))
+            reached |= self.bundle_to[b]
+        if w is not None and wc is not None and reached >= self.ctrl_to:
+            self.ev_copies += self.ev_queue
+            self.ev_queue = []
+            self.ctrl_promise = (w, wc)
+            self.announced = max(self.announced, w)  # the copy will say so, losslessly
+            if not self.ctrl_due:
+                self.ctrl_due = monotonic_ns() + CTRL_DEFER_NS
+        elif self.ev_queue:
+            self._flush_events(None if w is None else {"w": w, "wc": wc})
+            if w is not None and w > self.announced and self.ev_to >= self.wm_to:
+                self.announced = w
 
-    def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: dict[str, Any]) -> None:
-        """Send messages ``(stream, stream id, seq)`` on dora output ``b`` as one dora
-        message per ``BUNDLE_MAX``. A value's bytes are a numeric numpy array's own
-        buffer or anything else's codec bytes; those up to ``INLINE_MAX`` travel
-        in the metadata (``v``: ``"x"`` and their hex), larger ones as the Arrow
-        payload, zero-copy: the one array itself, or a struct array with a field per
-        value, each a one-element list of its bytes. The watermark promise ``extra``
-        rides on the last dora message (it covers them all)."""
-        pa = self.pa
+    def _send_bundle(self, b: str, msgs: list[tuple[Any, str, int]], extra: Extra) -> None:
+        """Send messages ``(stream, stream id, seq)`` on dora output ``b``, as one dora
+        message per ``BUNDLE_MAX`` (:func:`pack_bundle`); the watermark promise and the
+        events in ``extra`` ride on the last one (it covers them all)."""
         for at in range(0, len(msgs), BUNDLE_MAX):
-            part = msgs[at : at + BUNDLE_MAX]
-            big, sids, ks, ts, qs, cs, dts, shs, vs = [], [], [], [], [], [], [], [], []
-            for stream, i, q in part:
-                v = stream.values[q]
-                if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
-                    cs.append("a")
-                    dts.append(v.dtype.str)
-                    shs.append(",".join(str(d) for d in v.shape))
-                    raw = np.ascontiguousarray(v).reshape(-1).view(np.uint8)
-                    if raw.size <= INLINE_MAX:
-                        vs.append("x" + raw.tobytes().hex())
-                    else:
-                        vs.append("")
-                        big.append(raw)
-                else:
-                    cs.append("b")
-                    dts.append("")
-                    shs.append("")
-                    data = encode(v)
-                    if len(data) <= INLINE_MAX:
-                        vs.append("x" + data.hex())
-                    else:
-                        vs.append("")
-                        big.append(np.frombuffer(data, dtype=np.uint8))
-                sids.append(i)
-                ks.append(stream.keys[q])
-                ts.append(stream.ts[q])
-                qs.append(q)
-            md: dict[str, Any] = {"s": sids, "k": ks, "t": ts, "q": qs, "c": cs, "dt": dts}
-            md["sh"] = shs
-            md["v"] = vs
-            if at + BUNDLE_MAX >= len(msgs):
-                md.update(extra)
-            if not big:
-                payload = self._no_payload
-            elif len(big) == 1:
-                payload = pa.array(big[0])
-            else:
-                kids = [
-                    pa.LargeListArray.from_arrays(self._offsets(r.size), pa.array(r)) for r in big
-                ]
-                payload = pa.StructArray.from_arrays(kids, names=[str(j) for j in range(len(big))])
-            self._out(b, payload, md)
-
-    def _offsets(self, n: int) -> Any:
-        """The offsets ``[0, n]`` of a one-element list array (kept: sizes repeat)."""
-        offs = self._offsets_of.get(n)
-        if offs is None:
-            if len(self._offsets_of) > 256:
-                self._offsets_of.clear()
-            offs = self._offsets_of[n] = self.pa.array(np.array([0, n], dtype=np.int64))
-        return offs
+            last = at + BUNDLE_MAX >= len(msgs)
+            payload, head = pack_bundle(
+                self.pa, msgs[at : at + BUNDLE_MAX], extra if last else NO_EXTRA
+            )
+            self._out(b, payload, {"h": head})
 
     def _log_new(self) -> None:
         """Log the records made since the last call and the messages they output
@@ -434,39 +527,6 @@ class NodeRun:
         while self.n_drops < len(eng.drops):
             w.drop(eng.drops[self.n_drops])
             self.n_drops += 1
-
-    def _payload(self, b: str, value: Any, n: int) -> list[np.ndarray]:
-        """The ``n`` large values' bytes of a bundle's payload (views into dora's
-        buffer; see _send_bundle)."""
-        if n == 0:
-            return []
-        bufs = value.buffers()
-        if n == 1 and len(bufs) == 2 and value.type == self.pa.uint8():
-            data = bufs[1]
-            if data is None:
-                return [_EMPTY]
-            return [np.frombuffer(data, dtype=np.uint8)[value.offset : value.offset + len(value)]]
-        # a struct: its validity, then per value the list's validity and offsets, the
-        # bytes' validity and the bytes
-        if len(bufs) != 1 + 4 * n or value.offset:
-            raise RuntimeError(f"node {self.name}: a malformed message on {b} ({value.type})")
-        out = []
-        for j in range(n):
-            lo, hi = np.frombuffer(bufs[2 + 4 * j], dtype=np.int64, count=2)
-            data = bufs[4 + 4 * j]
-            out.append(np.frombuffer(data, dtype=np.uint8)[lo:hi] if data is not None else _EMPTY)
-        return out
-
-    @staticmethod
-    def _value(raw: np.ndarray, codec: str, dtype: str, shape: str) -> Any:
-        """A message's value from its bytes (a view into dora's buffer) and its
-        ``c``/``dt``/``sh`` metadata: a numeric array as a read-only view of them."""
-        if codec == "a":
-            arr = raw.view(np.dtype(dtype))
-            arr = arr.reshape(tuple(int(d) for d in shape.split(",")) if shape else ())
-            arr.flags.writeable = False
-            return arr
-        return decode(raw.tobytes())
 
     def _out(self, output: str, data: Any, md: dict[str, Any] | None = None) -> None:
         """Send on a dora output. A failure means this node lost its daemon (its
@@ -525,7 +585,7 @@ class NodeRun:
             self._send_wm(wm)
 
     def _send_wm(self, wm: int) -> None:
-        if self.ev_queue:
+        if self.ev_queue or self.ctrl_due:
             self._flush_events()
         if not self.wm_to:
             return  # nobody waits on this node
@@ -599,7 +659,7 @@ class NodeRun:
         qs = [int(q) for q in md["q"] if 0 <= int(q) < self.sent[out_id]]
         self.resent += len(qs)
         if qs:
-            self._send_bundle(self.bundle_out[out_id], [(stream, out_id, q) for q in qs], {})
+            self._send_bundle(self.bundle_out[out_id], [(stream, out_id, q) for q in qs], NO_EXTRA)
 
     def _handle(self, ev: dict[str, Any]) -> None:
         kind = ev["type"]
@@ -623,8 +683,9 @@ class NodeRun:
                 self._apply_wm(p)
             elif iid.startswith("e_"):
                 p = iid[2:]
-                self._event(p, int(md["i"]), int(ev["value"].to_pylist()[0]), md["n"])
-                self._promise(p, md)
+                for i, key, name in zip(md["i"], ev["value"].to_pylist(), md["n"], strict=True):
+                    self._event(p, i, key, name)
+                self._promise(p, md.get("w"), md.get("wc"))
             elif iid.startswith("n_"):
                 self._resend(md)
             elif iid.startswith("f_") and "ready" in md:
@@ -651,39 +712,25 @@ class NodeRun:
                 self.stop_reason = "dora stop"
 
     def _bundle(self, b: str, value: Any, md: dict[str, Any]) -> None:
-        """One dora message of bundle ``b`` (see _send_bundle): its messages appended,
-        then the watermark it carries."""
-        vs = md["v"]
-        big = self._payload(b, value, sum(1 for x in vs if not x))
-        cs, dts, shs = md["c"], md["dt"], md["sh"]
-        at = 0
-        for j, (iid, q, k, t) in enumerate(zip(md["s"], md["q"], md["k"], md["t"], strict=True)):
-            if vs[j]:
-                raw = np.frombuffer(bytes.fromhex(vs[j][1:]), dtype=np.uint8)
-            else:
-                raw = big[at]
-                at += 1
+        """One dora message of bundle ``b`` (:func:`pack_bundle`): its messages
+        appended, then its events and the watermark promise it carries."""
+        msgs, (w, wc, evs) = unpack_bundle(value, md["h"])
+        for iid, q, k, t, v in msgs:
             if iid in self.inputs:
-                self._message(iid, int(q), int(k), int(t), self._value(raw, cs[j], dts[j], shs[j]))
+                self._message(iid, q, k, t, v)
         p = self.bundle_from[b]
-        if "ei" in md and p in self.ev_ahead:
-            for i, key, name in zip(md["ei"], md["ek"], md["en"], strict=True):
-                self._event(p, int(i), int(key), name)
-        self._promise(p, md)
+        if evs and p in self.ev_ahead:
+            for j in range(0, len(evs), 3):
+                self._event(p, evs[j], evs[j + 1], evs[j + 2])
+        self._promise(p, w, wc)
 
-    def _promise(self, p: str, md: dict[str, Any]) -> None:
-        """Take the watermark promise a message of node ``p`` carries, if any; apply
-        what can be applied."""
-        if "w" in md:
-            counts = md["wc"]
+    def _promise(self, p: str, w: int | None, counts: list[int] | None) -> None:
+        """Take the watermark promise ``w`` (and the message ``counts`` it covers) a
+        message of node ``p`` carries, if any; apply what can be applied."""
+        if w is not None and counts is not None:
             outs = self.outputs_of[p]
             self.wm_pending[p].append(
-                (
-                    int(md["w"]),
-                    counts[0],
-                    dict(zip([FAULTS, *outs], counts[1:], strict=True)),
-                    monotonic_ns(),
-                )
+                (w, counts[0], dict(zip([FAULTS, *outs], counts[1:], strict=True)), monotonic_ns())
             )
         self._apply_wm(p)
 
@@ -740,6 +787,8 @@ class NodeRun:
 
     def _poll(self, timeout_s: float) -> None:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
+        if self.ctrl_due and monotonic_ns() >= self.ctrl_due:
+            self._flush_copies()
         batch: list[Any] = []
         if self.closed:  # every sender is gone: nothing more will arrive
             if timeout_s > 0:
@@ -747,9 +796,9 @@ class NodeRun:
         else:
             try:
                 ev = self.node.next(timeout=timeout_s) if timeout_s > 0 else None
-                if ev is not None:
-                    batch.append(ev)
-                batch.extend(self.node.drain() or [])
+                # the one that woke us is handled at once (it may be all a step
+                # waits for); the others at the next poll
+                batch = [ev] if ev is not None else self.node.drain() or []
             except RuntimeError as err:  # dora: "Channel is closed" once all inputs closed
                 self.closed_by = str(err).splitlines()[0]
                 self._closed()
@@ -772,6 +821,8 @@ class NodeRun:
                 self.dead.add(p)
 
     def _poll_until(self, deadline_ns: int) -> None:
+        if self.ctrl_due:
+            deadline_ns = min(deadline_ns, self.ctrl_due)
         left = deadline_ns - monotonic_ns()
         self._poll(min(max(left, 0) / 1e9, _POLL_S) if left > 0 else 0)
 
@@ -780,6 +831,10 @@ class NodeRun:
         from dora import Node
 
         self.node: Any = Node()
+        # This thread's steps and sends are what the latency is made of; the log
+        # writer's thread yields the GIL to it within 0.5 ms, not 5 (as on the trio
+        # backend with a realtime thread).
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.engine.start(self.local)
         for rt in self.local:
             rt.fast = self.engine.step_fn(rt)
