@@ -100,14 +100,14 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
     big: list[np.ndarray] = []
     for stream, i, q in msgs:
         v = stream.values[q]
-        if type(v) is np.ndarray and v.dtype.kind in "biuf" and v.dtype.isnative:
-            raw = np.ascontiguousarray(v).reshape(-1).view(np.uint8)
-            dt, shape = v.dtype.str, v.shape
-            if raw.size <= INLINE_MAX:
-                inline: bytes | None = raw.tobytes()
+        dt = type(v) is np.ndarray and _DTYPE_STR[v.dtype]
+        if dt:
+            shape = v.shape
+            if v.nbytes <= INLINE_MAX:
+                inline: bytes | None = v.tobytes()
             else:
                 inline = None
-                big.append(raw)
+                big.append(np.ascontiguousarray(v).reshape(-1).view(np.uint8))
         else:
             data = encode(v)
             dt, shape = "", None
@@ -124,6 +124,30 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
         return pa.array(big[0]), head
     kids = [pa.LargeListArray.from_arrays(_offsets(pa, r.size), pa.array(r)) for r in big]
     return pa.StructArray.from_arrays(kids, names=[str(j) for j in range(len(big))]), head
+
+
+class _DtypeStr(dict[Any, str]):
+    """``dtype.str`` of the numeric native-order numpy dtypes (those that travel as
+    their bytes), by dtype; '' for any other."""
+
+    def __missing__(self, dt: Any) -> str:
+        s = self[dt] = dt.str if dt.kind in "biuf" and dt.isnative else ""
+        return s
+
+
+class _Dtypes(dict[str, Any]):
+    """The numpy dtype of a ``dtype.str`` that :data:`_DTYPE_STR` gives."""
+
+    def __missing__(self, s: str) -> Any:
+        dt = np.dtype(s)
+        if _DTYPE_STR[dt] != s:
+            raise RuntimeError(f"a malformed dora message: dtype {s!r}")
+        self[s] = dt
+        return dt
+
+
+_DTYPE_STR = _DtypeStr()
+_DTYPE = _Dtypes()
 
 
 @functools.cache
@@ -150,16 +174,25 @@ def unpack_bundle(value: Any, head: str) -> tuple[list[tuple[str, int, int, int,
             raw = big[at]
             at += 1
             if dt:
-                arr = raw.view(dt).reshape(shape)
+                arr = raw.view(_DTYPE[dt]).reshape(shape)
                 arr.flags.writeable = False
                 out.append((iid, q, k, t, arr))
             else:
-                out.append((iid, q, k, t, decode(raw.tobytes())))
+                out.append((iid, q, k, t, _decoded(raw.tobytes())))
         elif dt:  # a read-only view of the bytes
-            out.append((iid, q, k, t, np.frombuffer(inline, dtype=dt).reshape(shape)))
+            arr = np.frombuffer(inline, dtype=_DTYPE[dt])
+            out.append((iid, q, k, t, arr if len(shape) == 1 else arr.reshape(shape)))
         else:
-            out.append((iid, q, k, t, decode(inline)))
+            out.append((iid, q, k, t, _decoded(inline)))
     return out, (w, wc, evs)
+
+
+def _decoded(data: bytes) -> Any:
+    """A value from its codec bytes; an array read-only, as every message is."""
+    v = decode(data)
+    if type(v) is np.ndarray:
+        v.flags.writeable = False
+    return v
 
 
 def _payload(value: Any, n: int) -> list[np.ndarray]:
@@ -272,6 +305,7 @@ class NodeRun:
         # producer logs IDs only), the others copied once a newer message arrived.
         self.released = dict.fromkeys(self.inputs, 0)
         self.n_freed = {"dropped": 0, "copied": 0}
+        self.shm_in = False  # a large value arrived since the last _release_inputs
         readers: dict[str, list[Any]] = {i: [] for i in self.inputs}
         stream_iid = {id(st): i for i, st in self.inputs.items()}
         for rt in self.local:
@@ -323,6 +357,12 @@ class NodeRun:
         self.events_from = list(me["events_from"])
         self.outputs_of = {n: d["outputs"] for n, d in wired["nodes"].items()}
         self.producer_of = {i: n for n, outs in self.outputs_of.items() for i in outs}
+        # per producer node: the names of a watermark's message counts, and which of
+        # its outputs this node receives
+        self.count_keys = {n: [FAULTS, *outs] for n, outs in self.outputs_of.items()}
+        self.heard = {
+            n: [i for i in outs if i in self.inputs] for n, outs in self.outputs_of.items()
+        }
         self.dead: set[str] = set()  # input closed before its final watermark
         self.timed_out: dict[str, int] = {}  # node -> first missed wait (monotonic ns)
         self.lost: set[str] = set()
@@ -608,7 +648,7 @@ class NodeRun:
         pend = self.wm_pending[p]
         if not pend:
             return
-        outs = self.outputs_of[p]
+        got, heard = self.got, self.heard[p]
         best = self.wm[p]
         n_got_ev = self.got_ev.get(p)
         for wm, n_ev, counts, _ in pend:
@@ -616,7 +656,7 @@ class NodeRun:
                 continue
             if self.got_faults.get(p, 0) < counts[FAULTS]:
                 continue  # a fault it latched before this watermark: take it first
-            if any(self.got[i] < counts[i] for i in outs if i in self.got):
+            if any(got[i] < counts[i] for i in heard):
                 continue
             best = wm
         if best > self.wm[p]:
@@ -715,6 +755,8 @@ class NodeRun:
         """One dora message of bundle ``b`` (:func:`pack_bundle`): its messages
         appended, then its events and the watermark promise it carries."""
         msgs, (w, wc, evs) = unpack_bundle(value, md["h"])
+        if len(value):
+            self.shm_in = True
         for iid, q, k, t, v in msgs:
             if iid in self.inputs:
                 self._message(iid, q, k, t, v)
@@ -728,9 +770,13 @@ class NodeRun:
         """Take the watermark promise ``w`` (and the message ``counts`` it covers) a
         message of node ``p`` carries, if any; apply what can be applied."""
         if w is not None and counts is not None:
-            outs = self.outputs_of[p]
             self.wm_pending[p].append(
-                (w, counts[0], dict(zip([FAULTS, *outs], counts[1:], strict=True)), monotonic_ns())
+                (
+                    w,
+                    counts[0],
+                    dict(zip(self.count_keys[p], counts[1:], strict=True)),
+                    monotonic_ns(),
+                )
             )
         self._apply_wm(p)
 
@@ -759,6 +805,7 @@ class NodeRun:
         bytes: same hash, same trace) — on arrival only past ``copy_backlog`` of
         them, else after a step, off the path to the next step. The newest stays
         zero-copy."""
+        self.shm_in = False
         progress = -1
         for iid, stream in self.inputs.items():
             i, last = self.released[iid], len(stream) - 1
@@ -805,7 +852,7 @@ class NodeRun:
         for e in batch:
             if e is not None:
                 self._handle(e)
-        if batch:
+        if self.shm_in:  # a large array arrived (in dora's shared memory)
             self._release_inputs(RELEASE_BACKLOG)
         if self.stop_reason is not None:
             raise _Stop
