@@ -97,7 +97,7 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
     zero-copy: the one array itself, or a struct array with a field per value, each a
     one-element list of its bytes."""
     rows: list[tuple[Any, ...]] = []
-    big: list[np.ndarray] = []
+    big: list[Any] = []  # pyarrow buffers over the values' own bytes
     for stream, i, q in msgs:
         v = stream.values[q]
         dt = type(v) is np.ndarray and _DTYPE_STR[v.dtype]
@@ -107,7 +107,7 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
                 inline: bytes | None = v.tobytes()
             else:
                 inline = None
-                big.append(np.ascontiguousarray(v).reshape(-1).view(np.uint8))
+                big.append(pa.py_buffer(v if v.flags.c_contiguous else np.ascontiguousarray(v)))
         else:
             data = encode(v)
             dt, shape = "", None
@@ -115,14 +115,20 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
                 inline = data
             else:
                 inline = None
-                big.append(np.frombuffer(data, dtype=np.uint8))
+                big.append(pa.py_buffer(data))
         rows.append((i, q, stream.keys[q], stream.ts[q], dt, shape, inline))
     head = msgpack.packb((rows, *extra)).hex()
     if not big:
         return _empty_payload(pa), head
+    u8 = pa.uint8()
     if len(big) == 1:
-        return pa.array(big[0]), head
-    kids = [pa.LargeListArray.from_arrays(_offsets(pa, r.size), pa.array(r)) for r in big]
+        return pa.Array.from_buffers(u8, big[0].size, [None, big[0]]), head
+    kids = [
+        pa.LargeListArray.from_arrays(
+            _offsets(pa, b.size), pa.Array.from_buffers(u8, b.size, [None, b])
+        )
+        for b in big
+    ]
     return pa.StructArray.from_arrays(kids, names=[str(j) for j in range(len(big))]), head
 
 
@@ -151,6 +157,13 @@ _DTYPE = _Dtypes()
 
 
 @functools.cache
+def _uint8() -> Any:
+    import pyarrow as pa
+
+    return pa.uint8()
+
+
+@functools.cache
 def _empty_payload(pa: Any) -> Any:
     return pa.array(_EMPTY)
 
@@ -171,14 +184,17 @@ def unpack_bundle(value: Any, head: str) -> tuple[list[tuple[str, int, int, int,
     at = 0
     for iid, q, k, t, dt, shape, inline in rows:
         if inline is None:
-            raw = big[at]
+            buf, offset, size = big[at]
             at += 1
             if dt:
-                arr = raw.view(_DTYPE[dt]).reshape(shape)
+                d = _DTYPE[dt]
+                arr = np.frombuffer(buf, dtype=d, count=size // d.itemsize, offset=offset)
+                if len(shape) != 1:
+                    arr = arr.reshape(shape)
                 arr.flags.writeable = False
                 out.append((iid, q, k, t, arr))
             else:
-                out.append((iid, q, k, t, _decoded(raw.tobytes())))
+                out.append((iid, q, k, t, _decoded(bytes(memoryview(buf)[offset : offset + size]))))
         elif dt:  # a read-only view of the bytes
             arr = np.frombuffer(inline, dtype=_DTYPE[dt])
             out.append((iid, q, k, t, arr if len(shape) == 1 else arr.reshape(shape)))
@@ -195,25 +211,22 @@ def _decoded(data: bytes) -> Any:
     return v
 
 
-def _payload(value: Any, n: int) -> list[np.ndarray]:
-    """The ``n`` large values' bytes of a bundle's payload (views into dora's buffer)."""
+def _payload(value: Any, n: int) -> list[tuple[Any, int, int]]:
+    """Where the ``n`` large values of a bundle's payload are: ``(buffer, offset,
+    size)`` in dora's received buffers (see :func:`pack_bundle`)."""
     if n == 0:
         return []
     bufs = value.buffers()
-    if n == 1 and len(bufs) == 2 and str(value.type) == "uint8":
-        data = bufs[1]
-        if data is None:
-            return [_EMPTY]
-        return [np.frombuffer(data, dtype=np.uint8)[value.offset : value.offset + len(value)]]
+    if n == 1 and len(bufs) == 2 and bufs[1] is not None and value.type == _uint8():
+        return [(bufs[1], value.offset, len(value))]
     # a struct: its validity, then per value the list's validity and offsets, the
     # bytes' validity and the bytes
-    if len(bufs) != 1 + 4 * n or value.offset:
+    if len(bufs) != 1 + 4 * n or value.offset or any(b is None for b in bufs[4::4]):
         raise RuntimeError(f"a malformed dora message: {n} large values in a {value.type}")
     out = []
     for j in range(n):
         lo, hi = np.frombuffer(bufs[2 + 4 * j], dtype=np.int64, count=2)
-        data = bufs[4 + 4 * j]
-        out.append(np.frombuffer(data, dtype=np.uint8)[lo:hi] if data is not None else _EMPTY)
+        out.append((bufs[4 + 4 * j], int(lo), int(hi - lo)))
     return out
 
 
@@ -803,7 +816,7 @@ class NodeRun:
         no step still to come can read (a newer one is visible at every such tag) is
         dropped; any other is copied once a newer one arrived (the copy holds the same
         bytes: same hash, same trace) — on arrival only past ``copy_backlog`` of
-        them, else after a step, off the path to the next step. The newest stays
+        them, before a wait, else after a step, off the path to the next step. The newest stays
         zero-copy."""
         self.shm_in = False
         progress = -1
@@ -836,6 +849,10 @@ class NodeRun:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
         if self.ctrl_due and monotonic_ns() >= self.ctrl_due:
             self._flush_copies()
+        if self.shm_in and timeout_s > 0:
+            # a large array arrived (in dora's shared memory) and no step ran since:
+            # let go of what it superseded before waiting, not on the way to a step
+            self._release_inputs(RELEASE_BACKLOG)
         batch: list[Any] = []
         if self.closed:  # every sender is gone: nothing more will arrive
             if timeout_s > 0:
@@ -852,8 +869,6 @@ class NodeRun:
         for e in batch:
             if e is not None:
                 self._handle(e)
-        if self.shm_in:  # a large array arrived (in dora's shared memory)
-            self._release_inputs(RELEASE_BACKLOG)
         if self.stop_reason is not None:
             raise _Stop
         if self.disconnected is not None:

@@ -22,6 +22,8 @@ VALUES = [
     np.array([True, False]),
     np.arange(INLINE_MAX + 1, dtype=np.uint8),  # just past inline
     np.arange(100_000, dtype=np.float64).reshape(1000, 100),
+    np.arange(2000.0)[::2],  # large, not contiguous: sent as a contiguous copy
+    np.arange(1000, dtype=">f8"),  # large codec bytes
     1234567890123456,
     -1.5,
     "grasp",
