@@ -54,7 +54,10 @@ RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 500_000_000
 SEND_RETRY_NS = 50_000_000
 SWITCH_INTERVAL_S = 0.0005
-CTRL_DEFER_NS = 2_000_000  # the lossless copies of control data carried (_send_outputs)
+#: Work that can wait until a step's data reached its consumers, done this much later
+#: (not competing with them for the CPU): the lossless copies of the control data that
+#: the data carried (_send_outputs), and logging the step (_log_new).
+CTRL_DEFER_NS = 2_000_000
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
 BUNDLE_MAX = 64  # messages per dora message
 INLINE_MAX = 256  # values up to this many bytes travel in the metadata (as hex)
@@ -304,6 +307,7 @@ class NodeRun:
         }
         self.sent = {i: 0 for _, i in self.out}
         self.n_logged = 0
+        self.log_due = 0  # when the records not logged yet are (0: none waiting)
         self.n_drops = 0
         self.out_by_id = {i: stream for stream, i in self.out}
         self.nacked: dict[str, int] = {}  # input -> last nack (monotonic ns)
@@ -560,6 +564,7 @@ class NodeRun:
         """Log the records made since the last call and the messages they output
         (after their messages were sent: encoding a large value for the log never
         delays its consumers)."""
+        self.log_due = 0
         eng, w = self.engine, self.writer
         raw = eng.raw
         if self.n_logged < len(raw):
@@ -847,8 +852,12 @@ class NodeRun:
 
     def _poll(self, timeout_s: float) -> None:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
-        if self.ctrl_due and monotonic_ns() >= self.ctrl_due:
-            self._flush_copies()
+        if self.ctrl_due or self.log_due:
+            now = monotonic_ns()
+            if self.ctrl_due and now >= self.ctrl_due:
+                self._flush_copies()
+            if self.log_due and now >= self.log_due:
+                self._log_new()
         if self.shm_in and timeout_s > 0:
             # a large array arrived (in dora's shared memory) and no step ran since:
             # let go of what it superseded before waiting, not on the way to a step
@@ -883,8 +892,9 @@ class NodeRun:
                 self.dead.add(p)
 
     def _poll_until(self, deadline_ns: int) -> None:
-        if self.ctrl_due:
-            deadline_ns = min(deadline_ns, self.ctrl_due)
+        for due in (self.ctrl_due, self.log_due):
+            if due:
+                deadline_ns = min(deadline_ns, due)
         left = deadline_ns - monotonic_ns()
         self._poll(min(max(left, 0) / 1e9, _POLL_S) if left > 0 else 0)
 
@@ -1094,7 +1104,8 @@ class NodeRun:
                 eng.finish(*done)
         self.remaining.remove(rt)
         self._send_outputs(self._watermark())
-        self._log_new()
+        if not self.log_due:  # logged a little later: see CTRL_DEFER_NS
+            self.log_due = monotonic_ns() + CTRL_DEFER_NS
         self._release_inputs()
 
 

@@ -186,7 +186,10 @@ def _script(host: str, text: str) -> None:
         s.sendall(text.encode())
 
 
-def _wait(cond: object, timeout: float = 2.0) -> None:
+def _wait(cond: object, timeout: float = 10.0) -> None:
+    """Until ``cond()`` holds. These are claims about what the emulator does, not how
+    fast: the bound only ends a test that would hang (a fresh-clone CI run once missed
+    the old 2 s bound in this file while the test passed on its own)."""
     t0 = time.monotonic()
     while not cond():  # type: ignore[operator]
         assert time.monotonic() - t0 < timeout, "condition not reached"
@@ -214,7 +217,7 @@ def test_control_script_handshake_servoj_movej_and_stops(emu: URControllerEmulat
         # movej (1): synchronous, "done" (2) once the arm is there.
         target = q0 + np.array([0.2, 0, 0, 0, 0, -0.1])
         command(1, [*target, 1.0, 2.0])
-        _wait(lambda: emu.int_out[0] == 2, timeout=3.0)
+        _wait(lambda: emu.int_out[0] == 2)
         assert np.abs(emu.q - target).max() < 0.01
         command(0, [])
         _wait(lambda: emu.int_out[0] == 1)
