@@ -83,8 +83,11 @@ def test_large_arrays_are_views_of_the_payload_not_copies() -> None:
 
 
 def test_small_values_travel_in_the_header_alone() -> None:
-    payload, head = pack_bundle(pa, _bundle([np.zeros(4), 3, "x"]), NO_EXTRA)
+    values = [np.arange(4.0), 3, "x"]
+    payload, head = pack_bundle(pa, _bundle(values), NO_EXTRA)
     assert len(payload) == 0
+    msgs, _ = unpack_bundle(payload, head)
+    assert all(_same(v, m[4]) for v, m in zip(values, msgs, strict=True))
 
 
 def test_a_malformed_dtype_is_refused() -> None:
