@@ -820,8 +820,8 @@ class NodeRun:
         producer's next large send fails). A message of a ``droppable`` stream that
         no step still to come can read (a newer one is visible at every such tag) is
         dropped; any other is copied once a newer one arrived (the copy holds the same
-        bytes: same hash, same trace) — on arrival only past ``copy_backlog`` of
-        them, before a wait, else after a step, off the path to the next step. The newest stays
+        bytes: same hash, same trace) — before a wait only past ``copy_backlog`` of
+        them, else after a step, off the path to the next step. The newest stays
         zero-copy."""
         self.shm_in = False
         progress = -1
