@@ -434,3 +434,30 @@ def test_canonical_agent_live_has_no_late_steps() -> None:
     assert live.counts["vlm_plan_flow"]["steps"] == 2  # at 1.5 s and 3.5 s
     assert {n: c["late"] for n, c in live.counts.items()} == dict.fromkeys(live.counts, 0)
     assert live.trace() == sim.trace()
+
+
+def test_a_live_run_keeps_the_cyclic_gc_off_its_program(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Everything that exists when a live run starts, and what it makes every
+    ``REFREEZE`` ticks, is moved out of the cyclic GC's way: a full collection of a
+    program's heap (imports, drivers, records) held the GIL for 30-55 ms, and a 500 Hz
+    realtime command thread waited that long (tests/drivers/test_ur_live.py)."""
+    import gc
+
+    from retriever import _live
+
+    monkeypatch.setattr(_live, "REFREEZE", 50)
+    before = gc.get_freeze_count()
+    seen: list[int] = []
+
+    class Probe(Flow):
+        def step(self, inp: Any) -> int:
+            seen.append(gc.get_freeze_count())
+            return self.tick
+
+    with Pipeline("gc") as pipe:
+        pipe.add(Probe(name="probe") @ Rate(hz=200))
+    pipe.run(backend="trio", until=1.0)
+    assert len(seen) == 200
+    assert seen[0] > before  # the program was frozen before the first step
+    assert seen[-1] > seen[60]  # and what the run made since, every 50 ticks
+    assert gc.get_freeze_count() == before  # unfrozen when the run ends

@@ -238,6 +238,10 @@ def test_control_script_handshake_servoj_movej_and_stops(emu: URControllerEmulat
         assert any("command 7 is not implemented" in m for m in emu.messages)
         # A script that stops (fault injection) ends it too.
         command(0, [])
+        # The new program reads the command register on its first tick: were command 7
+        # still there (the RTDE input not applied yet), it would end at once, as on a
+        # real controller; a fresh-clone CI run once lost that race.
+        _wait(lambda: emu.int_in[0] == 0)
         _script(emu.host, FAKE_SCRIPT)
         _wait(lambda: emu.program_running)
         emu.stop_script()
