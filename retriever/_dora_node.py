@@ -1114,6 +1114,7 @@ class NodeRun:
             self.log_due = monotonic_ns() + CTRL_DEFER_NS
         self.unfrozen += 1
         if self.unfrozen >= REFREEZE:
+            gc.collect(1)  # the young generations' cyclic garbage is not frozen
             gc.freeze()
             self.unfrozen = 0
         self._release_inputs()

@@ -228,7 +228,9 @@ class LiveRunner:
             # What the run made so far leaves the cyclic GC's way (gc.freeze splices
             # lists: O(1)); else a full collection walks every record and message and
             # holds the GIL for tens of ms — a realtime thread's tick waits that long.
-            # Frozen objects are still freed by reference counting.
+            # Frozen objects are still freed by reference counting; the young
+            # generations are collected first, so their cyclic garbage is not frozen.
+            gc.collect(1)
             gc.freeze()
             self._unfrozen = 0
 
