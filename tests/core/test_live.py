@@ -446,18 +446,30 @@ def test_a_live_run_keeps_the_cyclic_gc_off_its_program(monkeypatch: pytest.Monk
     from retriever import _live
 
     monkeypatch.setattr(_live, "REFREEZE", 50)
+    calls: list[str] = []
+    freeze, unfreeze = gc.freeze, gc.unfreeze
+
+    def counted(name: str, fn: Any) -> Any:
+        def call() -> None:
+            calls.append(name)
+            fn()
+
+        return call
+
+    monkeypatch.setattr(gc, "freeze", counted("freeze", freeze))
+    monkeypatch.setattr(gc, "unfreeze", counted("unfreeze", unfreeze))
     before = gc.get_freeze_count()
-    seen: list[int] = []
+    seen: list[tuple[int, int]] = []
 
     class Probe(Flow):
         def step(self, inp: Any) -> int:
-            seen.append(gc.get_freeze_count())
+            seen.append((calls.count("freeze"), gc.get_freeze_count()))
             return self.tick
 
     with Pipeline("gc") as pipe:
         pipe.add(Probe(name="probe") @ Rate(hz=200))
     pipe.run(backend="trio", until=1.0)
     assert len(seen) == 200
-    assert seen[0] > before  # the program was frozen before the first step
-    assert seen[-1] > seen[60]  # and what the run made since, every 50 ticks
-    assert gc.get_freeze_count() == before  # unfrozen when the run ends
+    assert seen[0][0] == 1 and seen[0][1] > before  # frozen before the first step
+    assert seen[-1][0] == 1 + 199 // 50  # and again every 50 ticks
+    assert calls[-1] == "unfreeze" and gc.get_freeze_count() == before  # then released
