@@ -24,7 +24,6 @@ number travel in dora metadata.
 from __future__ import annotations
 
 import functools
-import gc
 import heapq
 import json
 import os
@@ -38,7 +37,7 @@ import numpy as np
 
 from ._clocks import Rate
 from ._codec import decode, encode
-from ._engine import Engine, FlowRT, builtin_event
+from ._engine import Engine, FlowRT, FrozenGc, builtin_event
 from ._ir import GraphIR
 from ._logprogram import pipeline_from_log
 from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
@@ -55,7 +54,6 @@ RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 500_000_000
 SEND_RETRY_NS = 50_000_000
 SWITCH_INTERVAL_S = 0.0005
-REFREEZE = 20_000  # steps between gc.freeze() calls (as on the trio backend)
 #: Work that can wait until a step's data reached its consumers, done this much later
 #: (not competing with them for the CPU): the lossless copies of the control data that
 #: the data carried (_send_outputs), and logging the step (_log_new).
@@ -310,7 +308,7 @@ class NodeRun:
         self.sent = {i: 0 for _, i in self.out}
         self.n_logged = 0
         self.log_due = 0  # when the records not logged yet are (0: none waiting)
-        self.unfrozen = 0  # steps since the last gc.freeze()
+        self.frozen = FrozenGc()
         self.n_drops = 0
         self.out_by_id = {i: stream for stream, i in self.out}
         self.nacked: dict[str, int] = {}  # input -> last nack (monotonic ns)
@@ -913,9 +911,7 @@ class NodeRun:
         self.engine.start(self.local)
         for rt in self.local:
             rt.fast = self.engine.step_fn(rt)
-        # The program and what the run makes leave the cyclic GC's way (a full
-        # collection of them holds the GIL for tens of ms), as on the trio backend.
-        gc.freeze()
+        self.frozen.start()  # a full GC pass would stall this loop (FrozenGc)
         status: dict[str, Any] = {"node": self.name, "flows": [rt.name for rt in self.local]}
         try:
             self.start_wall = self._common_start()
@@ -1112,11 +1108,7 @@ class NodeRun:
         self._send_outputs(self._watermark())
         if not self.log_due:  # logged a little later: see CTRL_DEFER_NS
             self.log_due = monotonic_ns() + CTRL_DEFER_NS
-        self.unfrozen += 1
-        if self.unfrozen >= REFREEZE:
-            gc.collect(1)  # the young generations' cyclic garbage is not frozen
-            gc.freeze()
-            self.unfrozen = 0
+        self.frozen.tick()
         self._release_inputs()
 
 

@@ -16,6 +16,7 @@ clock except for the informational ``wall_start``/``wall_end`` of each record.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import sys
 from collections.abc import Callable
@@ -51,6 +52,7 @@ from ._sync import ActionChunk, ActionChunking, PortMeta
 __all__ = [
     "Engine",
     "FlowRT",
+    "FrozenGc",
     "Prepared",
     "Trace",
     "builtin_event",
@@ -326,6 +328,43 @@ class Trace:
             rt.name: {"steps": rt.ticks, "skipped": rt.skipped, "late": 0, "faults": 0}
             for rt in self.rts
         }
+
+
+class FrozenGc:
+    """The cyclic garbage collector kept off a run's program, one rule for every
+    backend. Python's GC stops every thread while a full collection walks the heap:
+    tens of ms for a program with its imports and drivers, and more as the trace grows
+    (quadratic in run length), while a realtime thread's tick waits. ``start`` moves
+    what exists to the permanent generation (``gc.freeze`` splices lists: O(1)), and
+    ``refreeze`` — every ``EVERY`` new records, by :meth:`tick` or the backend's own
+    count — what the run made since, after a collection of the young generations (so
+    their cyclic garbage is not frozen); ``stop`` unfreezes. Frozen objects are still
+    freed by reference counting; cycles among them wait for the end of the run. It
+    decides nothing in a trace."""
+
+    EVERY = 20_000
+
+    def __init__(self) -> None:
+        self.unfrozen = 0
+
+    def start(self) -> None:
+        gc.freeze()
+        self.unfrozen = 0
+
+    def tick(self) -> None:
+        """One more record."""
+        self.unfrozen += 1
+        if self.unfrozen >= self.EVERY:
+            self.refreeze()
+
+    def refreeze(self) -> None:
+        gc.collect(1)
+        gc.freeze()
+        self.unfrozen = 0
+
+    @staticmethod
+    def stop() -> None:
+        gc.unfreeze()
 
 
 class Engine:

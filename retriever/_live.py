@@ -30,7 +30,6 @@ from __future__ import annotations
 import bisect
 import collections
 import contextlib
-import gc
 import logging
 import math
 import os
@@ -40,7 +39,7 @@ import threading
 from typing import Any
 
 from ._clocks import Rate, Trigger
-from ._engine import Engine, FlowRT, builtin_event, open_log, validate_events
+from ._engine import Engine, FlowRT, FrozenGc, builtin_event, open_log, validate_events
 from ._errors import ConfigError
 from ._ir import GraphIR
 from ._optional import require
@@ -62,7 +61,6 @@ DEFAULT_MAX_WAIT = 0.05  # s; capped at half the consumer's period
 # Delivered events are remembered this long (s) to drop a second delivery of the same
 # event at the same tag; the set is pruned whenever it has doubled (at least this big).
 SEEN_EVENTS_S = 10.0
-REFREEZE = 20_000  # ticks between gc.freeze() calls (see tick_done), as in the sim
 SEEN_EVENTS_PRUNE = 4096
 
 
@@ -165,7 +163,7 @@ class LiveRunner:
         # shared with the realtime processes when there are any (tick_done)
         self.shared = SharedCounters(len(rts))
         self.done = [0] * len(rts)
-        self._unfrozen = 0  # ticks since the last gc.freeze()
+        self.frozen = FrozenGc()
         self.pending: list[list[int]] = [[] for _ in rts]  # trigger tick keys queued
         self.emitters: dict[str, list[FlowRT]] = {}
         for rt in rts:
@@ -223,16 +221,7 @@ class LiveRunner:
             self.shared.a[i] = n
         if len(self.engine.raw) >= self.engine.compact_at:
             self._compact()
-        self._unfrozen += 1
-        if self._unfrozen >= REFREEZE:
-            # What the run made so far leaves the cyclic GC's way (gc.freeze splices
-            # lists: O(1)); else a full collection walks every record and message and
-            # holds the GIL for tens of ms — a realtime thread's tick waits that long.
-            # Frozen objects are still freed by reference counting; the young
-            # generations are collected first, so their cyclic garbage is not frozen.
-            gc.collect(1)
-            gc.freeze()
-            self._unfrozen = 0
+        self.frozen.tick()  # a full GC pass would stall realtime threads (FrozenGc)
 
     def _compact(self) -> None:
         """run(keep="none"/"last:N"): drop old records and free old messages — on the
@@ -559,8 +548,7 @@ class LiveRunner:
                 eng.start_wall = self.clock.wall_ns()
                 if threads:
                     sys.setswitchinterval(0.0005)
-                gc.freeze()  # the program, its imports, drivers: out of the GC's way
-                self._unfrozen = 0
+                self.frozen.start()  # the program, its imports, drivers
                 for th in threads:
                     if isinstance(self.clock, VirtualClock):
                         self.clock.reserve()  # taken by the thread (see _RealtimeThread)
@@ -594,7 +582,7 @@ class LiveRunner:
                     for a in self.actuators:
                         a.safe_stop()  # type: ignore[attr-defined]
             sys.setswitchinterval(old_switch)
-            gc.unfreeze()
+            self.frozen.stop()
             os.close(self._wake_r)
             os.close(self._wake_w)
 

@@ -10,7 +10,6 @@ repeating calendar (one hyperperiod). The steps themselves are the engine's
 
 from __future__ import annotations
 
-import gc
 import heapq
 import math
 from fractions import Fraction
@@ -18,7 +17,7 @@ from operator import attrgetter
 from typing import Any
 
 from ._clocks import Rate
-from ._engine import Engine, FlowRT, builtin_event, open_log, validate_events
+from ._engine import Engine, FlowRT, FrozenGc, builtin_event, open_log, validate_events
 from ._errors import ConfigError
 from ._ir import GraphIR
 from ._pipeline import Pipeline
@@ -33,7 +32,6 @@ class SimRunner:
     """One run of a compiled pipeline in virtual time."""
 
     CALENDAR_MAX = 50_000  # Rate ticks per hyperperiod worth precomputing
-    REFREEZE = 20_000  # records between gc.freeze() calls (see _run_calendar)
 
     def __init__(
         self,
@@ -117,11 +115,12 @@ class SimRunner:
         subs = self.subs
         cal = self._calendar()
         if cal is not None:
-            gc.freeze()
+            frozen = FrozenGc()
+            frozen.start()
             try:
-                self._run_calendar(*cal)
+                self._run_calendar(frozen, *cal)
             finally:
-                gc.unfreeze()
+                frozen.stop()
             return self.engine.result()
         eng, raw = self.engine, self.raw
         while heap:
@@ -197,10 +196,12 @@ class SimRunner:
         heapq.heapify(self._heap)
         return h, w0, w1, start
 
-    def _run_calendar(self, h: int, w0: list[Any], w1: list[Any], start: int) -> None:
+    def _run_calendar(
+        self, frozen: FrozenGc, h: int, w0: list[Any], w1: list[Any], start: int
+    ) -> None:
         heap, until = self._heap, self.until_ns
         base, entries = 0, w0
-        refreeze = self.REFREEZE
+        refreeze = frozen.EVERY
         mb = MICRO_BITS
         while True:
             for off, steps in entries:
@@ -217,13 +218,9 @@ class SimRunner:
             entries = w1
             if len(self.raw) >= self.engine.compact_at:  # run(keep="none"/"last:N")
                 self.engine.compact(wait_writer=True)
-            if len(self.raw) >= refreeze:
-                # The trace only grows: move it out of the cyclic GC's way, or every
-                # full collection walks all of it (quadratic in run length). Objects
-                # frozen this way are still freed by reference counting; cycles among
-                # them wait for the unfreeze at the end of the run.
-                gc.freeze()
-                refreeze = len(self.raw) + self.REFREEZE
+            if len(self.raw) >= refreeze:  # the trace only grows (FrozenGc)
+                frozen.refreeze()
+                refreeze = len(self.raw) + frozen.EVERY
 
     def _event(self, key: int, name: str) -> None:
         """An event occurrence leaves the queue; the built-in ones act on safety."""

@@ -438,14 +438,14 @@ def test_canonical_agent_live_has_no_late_steps() -> None:
 
 def test_a_live_run_keeps_the_cyclic_gc_off_its_program(monkeypatch: pytest.MonkeyPatch) -> None:
     """Everything that exists when a live run starts, and what it makes every
-    ``REFREEZE`` ticks, is moved out of the cyclic GC's way: a full collection of a
-    program's heap (imports, drivers, records) held the GIL for 30-55 ms, and a 500 Hz
+    ``FrozenGc.EVERY`` ticks, is moved out of the cyclic GC's way: a full collection of a
+    program's heap (imports, drivers, records) held the GIL for 28-55 ms, and a 500 Hz
     realtime command thread waited that long (tests/drivers/test_ur_live.py)."""
     import gc
 
-    from retriever import _live
+    from retriever._engine import FrozenGc
 
-    monkeypatch.setattr(_live, "REFREEZE", 50)
+    monkeypatch.setattr(FrozenGc, "EVERY", 50)
     calls: list[str] = []
     freeze, unfreeze = gc.freeze, gc.unfreeze
 

@@ -7,7 +7,7 @@ Stated tracking error: reference q(t) = home + A (1 - cos(2 pi 0.5 Hz t)), A = 0
 (peak 0.63 rad/s); from 1 s on, every joint within 0.03 rad of q(t) at the time each
 state sample was read, 0.01 rad RMS (measured here: 0.006-0.010 rad max; 0.02-0.04
 before the live backend kept the cyclic GC off the program, when a full collection
-held the GIL for 30-55 ms mid-run). What is left is servoJ's smoothing
+held the GIL for 28-55 ms mid-run). What is left is servoJ's smoothing
 (lookahead 0.03 s, gain 1000: a 9 ms lag), the emulated joint servo, and commands the
 busy machine delayed (each one is sent for its tick's time).
 """
