@@ -37,6 +37,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+from ._dora_node import WAKE, WAKE_MS
 from ._engine import Engine, validate_events
 from ._errors import ConfigError, RetrieverError
 from ._ir import GraphIR
@@ -368,15 +369,19 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
                 inputs.append((f"n_{c}", f"{c}/nack", True))
         if name != names[0]:  # the first node announces the common start time
             inputs.append(("t0", f"{names[0]}/t0", True))
-        if inputs:
-            lines.append("    inputs:")
-            for k, v, control in inputs:
-                # Data takes dora's direct zenoh path (shared memory for large arrays),
-                # which can drop under load: a consumer asks for what is missing (nack).
-                # Control messages take the daemon path, which does not drop
-                # ("backpressure"); they are small.
-                policy = ", queue_policy: backpressure" if control else ""
-                lines.append(f"      {k}: {{source: {v}, queue_size: {QUEUE_SIZE}{policy}}}")
+        lines.append("    inputs:")
+        # dora's timer wakes the node's waits that have no timeout (_dora_node.WAKE);
+        # a node drains its ticks at every poll, so a long queue never fills (a full
+        # one would log each tick it discards)
+        timer = f"dora/timer/millis/{WAKE_MS}"
+        lines.append(f"      {WAKE}: {{source: {timer}, queue_size: {QUEUE_SIZE}}}")
+        for k, v, control in inputs:
+            # Data takes dora's direct zenoh path (shared memory for large arrays),
+            # which can drop under load: a consumer asks for what is missing (nack).
+            # Control messages take the daemon path, which does not drop
+            # ("backpressure"); they are small.
+            policy = ", queue_policy: backpressure" if control else ""
+            lines.append(f"      {k}: {{source: {v}, queue_size: {QUEUE_SIZE}{policy}}}")
     return "\n".join(lines) + "\n"
 
 

@@ -49,7 +49,15 @@ __all__ = ["NodeRun", "main"]
 INF = 1 << 62
 FAULTS = "!faults"  # the faults' entry in a watermark's message counts
 DEFAULT_MAX_WAIT_NS = 50_000_000
-_POLL_S = 0.005
+#: Every node hears dora's timer at this period (input ``WAKE``), so a wait with no
+#: deadline this close blocks in ``next()`` without a timeout. A timeout costs: dora
+#: arms a timer on a helper thread at each ``next(timeout)`` and wakes that thread
+#: again when an input ends the wait early (about 60 us per message, median over six
+#: paired runs of two plain dora nodes at 8 B: docs/dora.md "Waiting").
+WAKE = "wake"
+WAKE_MS = 5
+WAKE_NS = WAKE_MS * 1_000_000
+WAKE_SLACK_NS = 1_000_000  # a deadline within WAKE_NS + this is waited for with a timeout
 RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
 START_MARGIN_NS = 500_000_000
 SEND_RETRY_NS = 50_000_000
@@ -686,14 +694,15 @@ class NodeRun:
 
     def _repair(self) -> None:
         """Ask producers to resend data messages a watermark says were sent but that
-        have not arrived ``NACK_AFTER_NS`` later (dora's direct path can drop them)."""
+        have not arrived ``NACK_AFTER_NS`` later (dora's direct path can drop them):
+        once the oldest watermark still waiting for its messages (the first: they are
+        kept in arrival order) came that long ago, what the newest one counts and is
+        missing. (Not the newest's age: a steady stream keeps that young.)"""
         now = monotonic_ns()
         for p, pend in self.wm_pending.items():
-            if not pend or p in self.dead:
+            if not pend or p in self.dead or now - pend[0][3] < NACK_AFTER_NS:
                 continue
             newest = max(pend, key=lambda e: e[0])
-            if now - newest[3] < NACK_AFTER_NS:
-                continue
             for i, n in newest[2].items():
                 have = self.got.get(i)
                 if have is None or have >= n or now - self.nacked.get(i, 0) < NACK_AFTER_NS:
@@ -724,6 +733,8 @@ class NodeRun:
         kind = ev["type"]
         if kind == "INPUT":
             iid: str = ev["id"]
+            if iid == WAKE:
+                return
             md = ev.get("metadata") or {}
             if iid in self.bundle_from:
                 self._bundle(iid, ev["value"], md)
@@ -763,6 +774,9 @@ class NodeRun:
                 p = iid[2:]
                 if self.wm[p] < INF:
                     self.dead.add(p)
+        elif kind == "ERROR" and "fatal" in str(ev.get("error")):
+            # dora: the connection to this node's daemon broke (its machine is gone)
+            self.disconnected = str(ev.get("error")).splitlines()[0]
         elif kind == "STOP":
             if ev.get("id") == "ALL_INPUTS_CLOSED":  # upstream ended or died: run on
                 self.closed_by = "ALL_INPUTS_CLOSED"
@@ -851,25 +865,32 @@ class NodeRun:
                     i += 1
             self.released[iid] = i
 
-    def _poll(self, timeout_s: float) -> None:
-        """Handle what has arrived, waiting up to ``timeout_s`` for the first event."""
+    def _poll(self, timeout_s: float | None) -> None:
+        """Handle what has arrived, waiting up to ``timeout_s`` for the first event
+        (None: until one arrives; the wake timer's comes within ``WAKE_NS``)."""
         if self.ctrl_due or self.log_due:
             now = monotonic_ns()
             if self.ctrl_due and now >= self.ctrl_due:
                 self._flush_copies()
             if self.log_due and now >= self.log_due:
                 self._log_new()
-        if self.shm_in and timeout_s > 0:
+        if self.shm_in and timeout_s != 0:
             # a large array arrived (in dora's shared memory) and no step ran since:
             # let go of what it superseded before waiting, not on the way to a step
             self._release_inputs(RELEASE_BACKLOG)
         batch: list[Any] = []
         if self.closed:  # every sender is gone: nothing more will arrive
-            if timeout_s > 0:
-                sleep_until_ns(monotonic_ns() + round(timeout_s * 1e9))
+            if timeout_s != 0:
+                sleep_until_ns(monotonic_ns() + round((timeout_s or WAKE_MS / 1e3) * 1e9))
         else:
             try:
-                ev = self.node.next(timeout=timeout_s) if timeout_s > 0 else None
+                if timeout_s is None:
+                    ev = self.node.next()
+                    if ev is None:  # the event stream ended
+                        self.closed_by = "event stream ended"
+                        self._closed()
+                else:
+                    ev = self.node.next(timeout=timeout_s) if timeout_s > 0 else None
                 # the one that woke us is handled at once (it may be all a step
                 # waits for); the others at the next poll
                 batch = [ev] if ev is not None else self.node.drain() or []
@@ -893,11 +914,20 @@ class NodeRun:
                 self.dead.add(p)
 
     def _poll_until(self, deadline_ns: int) -> None:
+        """Poll, waiting at most until ``deadline_ns``. A far deadline is waited for
+        without a timeout (see ``WAKE``): the loop comes back within ``WAKE_NS`` and
+        waits again. Deferred work (``ctrl_due``, ``log_due``) shortens only a wait
+        that has a timeout anyway; else it is done at the next wake, at most
+        ``WAKE_NS`` after it was due."""
+        now = monotonic_ns()
+        left = deadline_ns - now
+        if left > WAKE_NS + WAKE_SLACK_NS:
+            self._poll(None)
+            return
         for due in (self.ctrl_due, self.log_due):
-            if due:
-                deadline_ns = min(deadline_ns, due)
-        left = deadline_ns - monotonic_ns()
-        self._poll(min(max(left, 0) / 1e9, _POLL_S) if left > 0 else 0)
+            if due and due - now < left:
+                left = due - now
+        self._poll(left / 1e9 if left > 0 else 0)
 
     # -- the loop --------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:

@@ -200,3 +200,48 @@ def test_an_event_counts_once_and_only_without_a_gap_before_it() -> None:
     assert node.got_ev["cam"] == 2 and not node.ev_ahead["cam"]
     node._event("cam", 0, 10, "shot")
     assert sorted(k for k, *_ in node.heap) == [10, 20]  # each trigger scheduled once
+
+
+def test_a_message_lost_mid_stream_is_asked_for_again(monkeypatch) -> None:
+    """dora's direct path can drop a data message. The watermarks that count it keep
+    coming (the stream goes on), so the age of the oldest one still waiting decides
+    when to ask again, not that of the newest."""
+    import pyarrow as pa
+
+    from retriever import _dora_node
+    from retriever._dora_node import NACK_AFTER_NS, NodeRun
+
+    now = [0]
+    monkeypatch.setattr(_dora_node, "monotonic_ns", lambda: now[0])
+    node = NodeRun.__new__(NodeRun)  # only the repair bookkeeping, no dora
+    node.pa, node.dead, node.nacked, node.nacks = pa, set(), {}, 0
+    node.got, node.early = {"m0": 5}, {"m0": {}}  # messages 0-4 arrived, 5 was lost
+    sent: list[dict] = []
+    node._out = lambda output, data, md=None: sent.append({"output": output, **md})
+    node.wm_pending = {"cam": []}
+    period = 5_000_000
+    for k in range(10):  # a promise every 5 ms, each counting the messages up to k + 6
+        now[0] = k * period
+        node.early["m0"][k + 6] = (k, k, None)  # every later message arrives
+        node.wm_pending["cam"].append(((k + 6) << 20, 0, {"m0": k + 6}, now[0]))
+        node._repair()
+        if now[0] < NACK_AFTER_NS:
+            assert sent == []
+    assert sent == [{"output": "nack", "p": "cam", "o": "m0", "q": [5]}]
+    assert node.nacks == 1  # once per NACK_AFTER_NS, not at every poll
+    now[0] = 30_000_000 + NACK_AFTER_NS
+    node._repair()
+    assert len(sent) == 2 and node.nacks == 2  # and again while it does not come
+
+
+def test_a_broken_daemon_connection_ends_the_node_as_disconnected() -> None:
+    """A node waiting in ``next()`` without a timeout learns that its daemon is gone
+    from dora's fatal error event (no send has to fail first)."""
+    from retriever._dora_node import NodeRun
+
+    node = NodeRun.__new__(NodeRun)  # only the event dispatch, no dora
+    node.disconnected = None
+    node._handle({"type": "ERROR", "error": "Timeout event stream error: Receiver timed out"})
+    assert node.disconnected is None  # a timed-out wait is not a lost daemon
+    node._handle({"type": "ERROR", "error": "fatal event stream error: daemon channel broken\n..."})
+    assert node.disconnected == "fatal event stream error: daemon channel broken"
