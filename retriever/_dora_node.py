@@ -71,6 +71,7 @@ BUNDLE_MAX = 64  # messages per dora message
 INLINE_MAX = 256  # values up to this many bytes travel in the metadata (as hex)
 RELEASE_BACKLOG = 1  # superseded arrays a stream may hold in shared memory between steps
 NACK_AFTER_NS = 30_000_000  # a message this overdue is asked for again
+NACK_GAP_NS = 5_000_000  # a message missing this long after a later one came: see _repair
 NACK_MAX = 256  # sequence numbers per nack  # from the last node up to t = 0
 START_TIMEOUT_NS = 60_000_000_000
 
@@ -326,6 +327,7 @@ class NodeRun:
         self.ready: set[str] = set()  # nodes that said they are up (the first node)
         self.inputs = {i: eng.streams[s] for s, i in sid.items() if i in set(me["inputs"])}
         self.early: dict[str, dict[int, tuple[int, int, Any]]] = {i: {} for i in self.inputs}
+        self.gap_since: dict[str, int] = {}  # input -> when a message came after a gap
         # Received arrays leave dora's shared memory (_release_inputs): those no local
         # port can read again are dropped when the log needs no copy of them (their
         # producer logs IDs only), the others copied once a newer message arrived.
@@ -693,29 +695,44 @@ class NodeRun:
         self.wm_pending[p] = [e for e in pend if e[0] > best]
 
     def _repair(self) -> None:
-        """Ask producers to resend data messages a watermark says were sent but that
-        have not arrived ``NACK_AFTER_NS`` later (dora's direct path can drop them):
-        once the oldest watermark still waiting for its messages (the first: they are
-        kept in arrival order) came that long ago, what the newest one counts and is
-        missing. (Not the newest's age: a steady stream keeps that young.)"""
+        """Ask producers to resend data messages that were sent but have not arrived
+        (dora's direct path can drop them):
+
+        - a gap: a later message of the stream came ``NACK_GAP_NS`` ago and this one
+          did not (a producer's messages on one path come in order; the grace covers
+          one that took the daemon path, e.g. too large for shared memory);
+        - a watermark: the oldest one still waiting for its messages (the first: they
+          are kept in arrival order) came ``NACK_AFTER_NS`` ago; then what the newest
+          one counts is asked for (not by the newest's age: a steady stream keeps that
+          young). It finds a lost last message, which leaves no gap.
+
+        A message still missing is asked for again every ``NACK_AFTER_NS``."""
         now = monotonic_ns()
+        for i, since in list(self.gap_since.items()):
+            if now - since >= NACK_GAP_NS:
+                self._nack(i, max(self.early[i]), now)
         for p, pend in self.wm_pending.items():
             if not pend or p in self.dead or now - pend[0][3] < NACK_AFTER_NS:
                 continue
             newest = max(pend, key=lambda e: e[0])
             for i, n in newest[2].items():
-                have = self.got.get(i)
-                if have is None or have >= n or now - self.nacked.get(i, 0) < NACK_AFTER_NS:
-                    continue
-                missing = [q for q in range(have, n) if q not in self.early[i]][:NACK_MAX]
-                if missing:
-                    self.nacked[i] = now
-                    self.nacks += len(missing)
-                    self._out(
-                        "nack",
-                        self.pa.array([0], type=self.pa.int64()),
-                        {"p": p, "o": i, "q": missing},
-                    )
+                if i in self.got:
+                    self._nack(i, n, now)
+
+    def _nack(self, i: str, upto: int, now: int) -> None:
+        """Ask for the messages of input ``i`` before ``upto`` that have not arrived,
+        unless that was asked less than ``NACK_AFTER_NS`` ago."""
+        have, p = self.got[i], self.producer_of[i]
+        if have >= upto or p in self.dead or now - self.nacked.get(i, -INF) < NACK_AFTER_NS:
+            return
+        early = self.early[i]
+        missing = [q for q in range(have, upto) if q not in early][:NACK_MAX]
+        if missing:
+            self.nacked[i] = now
+            self.nacks += len(missing)
+            self._out(
+                "nack", self.pa.array([0], type=self.pa.int64()), {"p": p, "o": i, "q": missing}
+            )
 
     def _resend(self, md: dict[str, Any]) -> None:
         if md.get("p") != self.name:
@@ -823,6 +840,11 @@ class NodeRun:
             k, t, v = early.pop(len(stream))
             stream.append(k, t, v)
             self.got[iid] += 1
+        if early:  # a gap before it: see _repair
+            if iid not in self.gap_since:
+                self.gap_since[iid] = monotonic_ns()
+        elif iid in self.gap_since:
+            del self.gap_since[iid]
 
     def _progress(self) -> int:
         """A tag key no local step still to come is below."""

@@ -216,6 +216,7 @@ def test_a_message_lost_mid_stream_is_asked_for_again(monkeypatch) -> None:
     node = NodeRun.__new__(NodeRun)  # only the repair bookkeeping, no dora
     node.pa, node.dead, node.nacked, node.nacks = pa, set(), {}, 0
     node.got, node.early = {"m0": 5}, {"m0": {}}  # messages 0-4 arrived, 5 was lost
+    node.gap_since, node.producer_of = {}, {"m0": "cam"}  # (no gap rule here: see below)
     sent: list[dict] = []
     node._out = lambda output, data, md=None: sent.append({"output": output, **md})
     node.wm_pending = {"cam": []}
@@ -245,3 +246,37 @@ def test_a_broken_daemon_connection_ends_the_node_as_disconnected() -> None:
     assert node.disconnected is None  # a timed-out wait is not a lost daemon
     node._handle({"type": "ERROR", "error": "fatal event stream error: daemon channel broken\n..."})
     assert node.disconnected == "fatal event stream error: daemon channel broken"
+
+
+def test_a_gap_in_a_stream_is_asked_for_after_a_short_grace(monkeypatch) -> None:
+    """A message that came after a missing one (one producer's messages keep their
+    order on a path) says it is lost sooner than any watermark: asked for
+    ``NACK_GAP_NS`` later, and the stream is whole once it comes."""
+    import pyarrow as pa
+
+    from retriever import _dora_node
+    from retriever._dora_node import NACK_GAP_NS, NodeRun
+    from retriever._edges import Stream
+
+    now = [0]
+    monkeypatch.setattr(_dora_node, "monotonic_ns", lambda: now[0])
+    node = NodeRun.__new__(NodeRun)  # only the repair bookkeeping, no dora
+    node.pa, node.dead, node.nacked, node.nacks, node.wm_pending = pa, set(), {}, 0, {}
+    stream = Stream("cam.out")
+    node.inputs, node.got, node.early = {"m0": stream}, {"m0": 0}, {"m0": {}}
+    node.gap_since, node.producer_of = {}, {"m0": "cam"}
+    sent: list[dict] = []
+    node._out = lambda output, data, md=None: sent.append({"output": output, **md})
+    for q in (0, 1, 2, 4, 5):  # 3 is lost
+        node._message("m0", q, q << 20, q, float(q))
+    assert len(stream) == 3 and node.gap_since == {"m0": 0}
+    now[0] = NACK_GAP_NS - 1
+    node._repair()
+    assert sent == []
+    now[0] = NACK_GAP_NS
+    node._repair()
+    assert sent == [{"output": "nack", "p": "cam", "o": "m0", "q": [3]}]
+    node._message("m0", 3, 3 << 20, 3, 3.0)  # the resent copy
+    assert stream.values == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0] and node.gap_since == {}
+    node._repair()
+    assert len(sent) == 1
