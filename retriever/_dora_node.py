@@ -55,7 +55,7 @@ DEFAULT_MAX_WAIT_NS = 50_000_000
 #: again when an input ends the wait early (about 60 us per message, median over six
 #: paired runs of two plain dora nodes at 8 B: docs/dora.md "Waiting").
 WAKE = "wake"
-WAKE_MS = 5
+WAKE_MS = 10  # each tick costs every node a wake (~50 us of CPU here): not too often
 WAKE_NS = WAKE_MS * 1_000_000
 WAKE_SLACK_NS = 1_000_000  # a deadline within WAKE_NS + this is waited for with a timeout
 RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
@@ -889,7 +889,12 @@ class NodeRun:
 
     def _poll(self, timeout_s: float | None) -> None:
         """Handle what has arrived, waiting up to ``timeout_s`` for the first event
-        (None: until one arrives; the wake timer's comes within ``WAKE_NS``)."""
+        (None: until one arrives; the wake timer's comes within ``WAKE_NS``). What
+        arrived is handled and nothing else, so a step it makes due follows at once;
+        the repairs and watermark announcements it leads to come at the next poll
+        (after that step, which carries this node's newest promise anyway)."""
+        self._repair()
+        self._announce()
         if self.ctrl_due or self.log_due:
             now = monotonic_ns()
             if self.ctrl_due and now >= self.ctrl_due:
@@ -926,8 +931,6 @@ class NodeRun:
             raise _Stop
         if self.disconnected is not None:
             raise _Lost(self.disconnected)
-        self._repair()
-        self._announce()
 
     def _closed(self) -> None:
         self.closed = True

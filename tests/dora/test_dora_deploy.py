@@ -83,7 +83,7 @@ def test_a_machine_makes_the_run_distributed_and_the_dataflow_says_where() -> No
         "queue_policy: backpressure}" in robot
     )
     # Every node hears dora's timer, so its far waits need no timeout (docs/dora.md).
-    assert yml.count("      wake: {source: dora/timer/millis/5, queue_size: 100000}") == len(
+    assert yml.count("      wake: {source: dora/timer/millis/10, queue_size: 100000}") == len(
         wired["nodes"]
     )
     # The camera's frames go to the other nodes that read them.
