@@ -461,9 +461,7 @@ class Engine:
             rt.port_names = tuple(p.name for p in rt.ports)
             rt.ctx = StepContext(rt.flow, list(rt.port_names))
             rt.inputs_cls = rt.ctx.inputs_cls
-            rt.plain = (
-                all(p.plain_latest for p in rt.ports) and not rt.ctx.multi and not self.arrival
-            )
+            rt.plain = all(p.plain_latest for p in rt.ports) and not self.arrival
             rt.checks = rt.actuator or bool(rt.chunk_outs)  # outputs need Engine.checked
             if rt.out_stream is not None:
                 rt.publish_out = make_out_publisher(rt, self)

@@ -11,7 +11,7 @@ from ._clocks import Rate
 from ._errors import FlowError
 from ._flow import Flow, Inputs, StepState, flow_seed
 
-__all__ = ["StepContext", "call_step", "seed_flow"]
+__all__ = ["StepContext", "call_step", "seed_flow", "step_outputs"]
 
 
 def seed_flow(flow: Flow, seed: int) -> np.random.Generator:
@@ -62,10 +62,17 @@ def call_step(
         ret = flow.step(inp)
     finally:
         ctx.events = None
+    return step_outputs(ctx, ret), events
+
+
+def step_outputs(ctx: StepContext, ret: Any) -> list[tuple[str, Any]]:
+    """The outputs ``[(output, value)]`` of a step that returned ``ret``, in declared
+    order (an output whose value is None is not published); a :class:`FlowError` for a
+    return that breaks the flow's contract."""
     if ret is None:
-        return [], events
+        return []
     if not ctx.multi:
-        return [("out", ret)], events
+        return [("out", ret)]
     if not isinstance(ret, dict):
         raise FlowError(
             f"flow {ctx.name}: declares outputs {ctx.outputs}, so step must return a dict "
@@ -76,6 +83,6 @@ def call_step(
             raise FlowError(
                 f"flow {ctx.name}: step returned output key {k!r}, which is not declared; "
                 f"declared outputs: {', '.join(ctx.outputs)}. Add it to `outputs = (...)` "
-                f"on {type(flow).__name__}"
+                f"on {type(ctx.flow).__name__}"
             )
-    return [(o, ret[o]) for o in ctx.outputs if o in ret and ret[o] is not None], events
+    return [(o, ret[o]) for o in ctx.outputs if o in ret and ret[o] is not None]

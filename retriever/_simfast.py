@@ -1,11 +1,13 @@
-"""Generated hot-path step functions for the sim backend.
+"""Generated hot-path step functions.
 
-For a flow whose inputs are all plain ``Latest()`` edges (no staleness contract) and
-that has the single output ``"out"``, the sim backend runs a step function generated
-here with the input loop unrolled and every stream column bound as a local — the
-same technique ``collections.namedtuple`` and ``dataclasses`` use. The semantics are
-those of ``_edges.LatestPort`` and ``_engine.Engine.run_step``; the property tests check
-the result against an independent reference evaluator.
+For a flow whose inputs are all plain ``Latest()`` edges (no staleness contract), the
+engine runs a step function generated here with the input loop unrolled and every
+stream column bound as a local — the same technique ``collections.namedtuple`` and
+``dataclasses`` use. A flow with the single output ``"out"`` also has its publish
+inlined; one with several outputs publishes through ``Engine.publish`` (its outputs
+read by ``_runtime.step_outputs``, as on the generic path). The semantics are those of
+``_edges.LatestPort`` and ``_engine.Engine.run_step``; the property tests check the
+result against an independent reference evaluator.
 """
 
 from __future__ import annotations
@@ -98,7 +100,7 @@ def make(rt, runner, inputs, LazyMeta):
     events = []
     ctx.plain_meta = lambda sels, t_ns: LazyMeta(rt, sels, t_ns, None)
 """
-    + _BIND
+    + "{bind_out}"
     + """{bind}
     def step(key, t_ns):
         tick = rt.ticks
@@ -116,7 +118,7 @@ def make(rt, runner, inputs, LazyMeta):
         ctx.tick = tick
         ctx.events = events  # reused: copied into the record only when not empty
         try:
-            ret = user_step(inp)
+            ret = user_step(inp){outputs}
         except Exception as e:
             events.clear()  # a failed step emits nothing
             runner.step_failed(rt, tick, key, e, sels, None)
@@ -151,22 +153,33 @@ _SELECT = """\
                 v{i} = d{i}
 """
 
-_FACTORIES: dict[tuple[int, bool, bool, bool], Callable[..., Callable[[int, int], None]]] = {}
+# A flow with several outputs: they are read (and checked against the declared ones)
+# inside the step's try, as call_step does, and published by the engine's one
+# multi-output path.
+_OUTPUTS_MULTI = "\n            outs = step_outputs(ctx, ret)"
+_PUBLISH_MULTI = "    runner.publish(rt, tick, key, t_ns, sels, outs, evs)\n"
+
+_FACTORIES: dict[tuple[int, bool, bool, bool, bool], Callable[..., Callable[[int, int], None]]] = {}
 
 
 def _factory(
-    nports: int, actuator: bool, checks: bool, zero_lat: bool
+    nports: int, actuator: bool, checks: bool, zero_lat: bool, multi: bool
 ) -> Callable[..., Callable[[int, int], None]]:
-    spec = (nports, actuator, checks, zero_lat)
+    spec = (nports, actuator, checks, zero_lat, multi)
     fn = _FACTORIES.get(spec)
     if fn is None:
         bind = "".join(f"    k{i}, vs{i}, d{i} = inputs[{i}]\n" for i in range(nports))
         select = "".join(_SELECT.format(i=i) for i in range(nports))
         tup = lambda name: "".join(f"{name}{i}, " for i in range(nports))  # noqa: E731
-        publish = _PUBLISH.substitute(
-            unset="True", zero_lat=repr(zero_lat), checks=repr(checks), order="False"
-        )
+        if multi:
+            publish = _PUBLISH_MULTI
+        else:
+            publish = _PUBLISH.substitute(
+                unset="True", zero_lat=repr(zero_lat), checks=repr(checks), order="False"
+            )
         src = _TEMPLATE.format(
+            bind_out="" if multi else _BIND,
+            outputs=_OUTPUTS_MULTI if multi else "",
             actuator=repr(actuator),
             bind=bind,
             select=select,
@@ -176,7 +189,9 @@ def _factory(
             publish="".join("    " + line + "\n" for line in publish.splitlines()),
         )
         ns = _namespace()
-        name = f"<retriever plain step, {nports} inputs, {actuator=} {checks=} {zero_lat=}>"
+        name = (
+            f"<retriever plain step, {nports} inputs, {actuator=} {checks=} {zero_lat=} {multi=}>"
+        )
         exec(compile(src, name, "exec"), ns)
         fn = _FACTORIES[spec] = ns["make"]
     return fn
@@ -185,8 +200,10 @@ def _factory(
 def _namespace() -> dict[str, Any]:
     from ._engine import _DROPPED, _PLAIN, _SCALAR_PACK
     from ._osclock import wall_ns
+    from ._runtime import step_outputs
 
     return {
+        "step_outputs": step_outputs,
         "bisect_right": bisect_right,
         "ndarray": np.ndarray,
         "plain": _PLAIN,
@@ -212,5 +229,5 @@ def make_out_publisher(rt: Any, runner: Any) -> Callable[..., None]:
 def make_plain_step(rt: Any, runner: Any, lazy_meta: type) -> Callable[[int, int], None]:
     """A step function for ``rt`` (see module docstring)."""
     inputs = tuple((s.keys, s.values, d) for s, d in rt.plain_inputs)
-    make = _factory(len(inputs), rt.actuator, rt.checks, rt.zero_latency)
+    make = _factory(len(inputs), rt.actuator, rt.checks, rt.zero_latency, rt.ctx.multi)
     return make(rt, runner, inputs, lazy_meta)
