@@ -498,13 +498,16 @@ class NodeRun:
 
     def _event(self, p: str, i: int, key: int, name: str) -> None:
         """Event number ``i`` of node ``p`` (at tag ``key``), once however often it comes."""
-        ahead = self.ev_ahead[p]
-        if i < self.got_ev[p] or i in ahead:
+        ahead, got = self.ev_ahead[p], self.got_ev[p]
+        if i == got and not ahead:  # the next one, none waiting: the usual case
+            self.got_ev[p] = got + 1
+        elif i < got or i in ahead:
             return
-        ahead.add(i)
-        while self.got_ev[p] in ahead:
-            ahead.discard(self.got_ev[p])
-            self.got_ev[p] += 1
+        else:
+            ahead.add(i)
+            while self.got_ev[p] in ahead:
+                ahead.discard(self.got_ev[p])
+                self.got_ev[p] += 1
         if self.subs.get(name) or name in BUILTIN_EVENTS:
             self._push_event(key, name)
 
@@ -831,10 +834,14 @@ class NodeRun:
         self._apply_wm(p)
 
     def _message(self, iid: str, q: int, k: int, t: int, v: Any) -> None:
-        stream = self.inputs[iid]
-        if q < len(stream):
+        stream, early = self.inputs[iid], self.early[iid]
+        n = len(stream.keys)
+        if q == n and not early:  # the next one, none waiting: the usual case
+            stream.append(k, t, v)
+            self.got[iid] = n + 1
+            return
+        if q < n:
             return  # a resent copy of a message that arrived after all
-        early = self.early[iid]
         early[q] = (k, t, v)
         while len(stream) in early:  # append in sequence order (IDs are positions)
             k, t, v = early.pop(len(stream))
