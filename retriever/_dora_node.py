@@ -104,7 +104,9 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
     hop, about 0.1 ms per message for a dozen of them here), a row ``[stream
     id, seq, tag key, event time ns, dtype, shape, inline]`` per message. A numeric
     numpy array travels as its own bytes (``dtype`` is its ``dtype.str``, ``shape`` a
-    list), anything else as its codec bytes (``dtype`` ``""``). Values up to
+    list), a Python int (within 64 bits), float or bool as itself in ``inline``
+    (``dtype`` ``"="``: msgpack keeps its type and value), anything else as its codec
+    bytes (``dtype`` ``""``). Values up to
     ``INLINE_MAX`` bytes are ``inline``; larger ones (``inline`` nil) are the payload,
     zero-copy: the one array itself, or a struct array with a field per value, each a
     one-element list of its bytes."""
@@ -112,7 +114,11 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
     big: list[Any] = []  # pyarrow buffers over the values' own bytes
     for stream, i, q in msgs:
         v = stream.values[q]
-        dt = type(v) is np.ndarray and _DTYPE_STR[v.dtype]
+        tv = type(v)
+        if tv in _AS_IS and (tv is not int or _INT_MIN <= v <= _INT_MAX):
+            rows.append((i, q, stream.keys[q], stream.ts[q], "=", None, v))
+            continue
+        dt = tv is np.ndarray and _DTYPE_STR[v.dtype]
         if dt:
             shape = v.shape
             if v.nbytes <= INLINE_MAX:
@@ -129,7 +135,7 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
                 inline = None
                 big.append(pa.py_buffer(data))
         rows.append((i, q, stream.keys[q], stream.ts[q], dt, shape, inline))
-    head = msgpack.packb((rows, *extra)).hex()
+    head = _pack((rows, *extra)).hex()
     if not big:
         return _empty_payload(pa), head
     u8 = pa.uint8()
@@ -142,6 +148,13 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
         for b in big
     ]
     return pa.StructArray.from_arrays(kids, names=[str(j) for j in range(len(big))]), head
+
+
+#: one msgpack packer for the node's main thread, which alone sends (msgpack.packb
+#: makes a new one per call: a third of a header's packing time)
+_pack = msgpack.Packer().pack
+_AS_IS = frozenset({int, float, bool})  # travel as themselves in a row (pack_bundle)
+_INT_MIN, _INT_MAX = -(1 << 63), (1 << 64) - 1  # what msgpack packs as an int
 
 
 class _DtypeStr(dict[Any, str]):
@@ -191,11 +204,15 @@ def unpack_bundle(value: Any, head: str) -> tuple[list[tuple[str, int, int, int,
     message of a bundle (see :func:`pack_bundle`), and what else it carries. A numeric
     array is a read-only view of the received buffer (no copy)."""
     rows, w, wc, evs = msgpack.unpackb(bytes.fromhex(head))
-    big = _payload(value, sum(1 for r in rows if r[6] is None))
+    big: list[tuple[Any, int, int]] | None = None  # read at the first large value
     out = []
     at = 0
     for iid, q, k, t, dt, shape, inline in rows:
-        if inline is None:
+        if dt == "=":
+            out.append((iid, q, k, t, inline))
+        elif inline is None:
+            if big is None:
+                big = _payload(value, sum(1 for r in rows if r[6] is None))
             buf, offset, size = big[at]
             at += 1
             if dt:
@@ -529,7 +546,9 @@ class NodeRun:
         that hears this node's control outputs, not while those nodes are handling the
         data: a second message at once would compete with them for the CPU, and a
         consumer that lost the data learns of it that much later (it asks again)."""
-        new = [(stream, i) for stream, i in self.out if self.sent[i] < len(stream)]
+        sent = self.sent
+        counts = [len(stream.keys) for stream, _ in self.out]
+        new = [(s, i, n) for (s, i), n in zip(self.out, counts, strict=True) if sent[i] < n]
         if not new:
             if self.ev_queue:
                 self._flush_events()
@@ -537,16 +556,16 @@ class NodeRun:
         w = wc = evs = None
         if promise is not None:
             w = promise
-            wc = [self.n_ev_sent, self.n_fault_sent, *(len(stream) for stream, _ in self.out)]
+            wc = [self.n_ev_sent, self.n_fault_sent, *counts]
         if self.ev_queue:
             evs = [x for e in self.ev_queue for x in e]
         bundles: dict[str, list[tuple[Any, str, int]]] = {}
-        for stream, i in new:
-            n = len(stream)
-            bundles.setdefault(self.bundle_out[i], []).extend(
-                (stream, i, q) for q in range(self.sent[i], n)
-            )
-            self.sent[i] = n
+        for stream, i, n in new:
+            msgs = bundles.get(self.bundle_out[i])
+            if msgs is None:
+                msgs = bundles[self.bundle_out[i]] = []
+            msgs += [(stream, i, q) for q in range(sent[i], n)]
+            sent[i] = n
         reached: set[str] = set()
         for b, msgs in bundles.items():
             self._send_bundle(b, msgs, (w, wc, evs))
@@ -688,9 +707,11 @@ class NodeRun:
                 continue
             if self.got_faults.get(p, 0) < counts[FAULTS]:
                 continue  # a fault it latched before this watermark: take it first
-            if any(got[i] < counts[i] for i in heard):
-                continue
-            best = wm
+            for i in heard:
+                if got[i] < counts[i]:
+                    break
+            else:
+                best = wm
         if best > self.wm[p]:
             self.wm[p] = best
             self.timed_out.pop(p, None)

@@ -24,8 +24,11 @@ VALUES = [
     np.arange(100_000, dtype=np.float64).reshape(1000, 100),
     np.arange(2000.0)[::2],  # large, not contiguous: sent as a contiguous copy
     np.arange(1000, dtype=">f8"),  # large codec bytes
-    1234567890123456,
+    1234567890123456,  # a Python int, float or bool travels as itself
     -1.5,
+    True,
+    (1 << 64) - 1,  # the 64-bit edges
+    -(1 << 63),
     "grasp",
     {"pose": [0.1, 0.2], "ok": True},
     list(range(200)),  # codec bytes past inline
@@ -49,7 +52,7 @@ def _same(a: object, b: object) -> bool:
             and a.shape == b.shape
             and np.array_equal(a, b)
         )
-    return bool(a == b)
+    return type(a) is type(b) and bool(a == b)
 
 
 @pytest.mark.parametrize("values", [[v] for v in VALUES] + [VALUES], ids=lambda v: f"{len(v)}")
