@@ -333,6 +333,11 @@ def dataflow_yaml(ir: GraphIR, dep: Deployment, wired: dict[str, Any], rundir: s
         "PYTHONUNBUFFERED": "1",
         "RETRIEVER_DORA_CWD": os.getcwd(),
         "DORA_NODE_SHM_POOL_SIZE": str(dep.shm_pool_mb << 20),
+        # A node's next(timeout) that times out is an eyre error inside dora; with
+        # RUST_BACKTRACE=1 (kept for panics) each one captured and formatted a
+        # backtrace: 75-90 ms the first time, then ~0.3 ms of CPU per timed-out wait
+        # (docs/dora.md "Waiting").
+        "RUST_LIB_BACKTRACE": "0",
     }
     lines = [
         f"# dora dataflow of pipeline {ir.name!r}, written by Retriever (docs/dora.md).",

@@ -42,7 +42,9 @@ from ._ir import GraphIR
 from ._logprogram import pipeline_from_log
 from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
 from ._pipeline import BUILTIN_EVENTS
-from ._records import MICRO_BITS, Fault, R, tag_key
+from ._realtime import elevate, max_missed_of
+from ._records import MICRO_BITS, Fault, R, key_tag, tag_key
+from ._safety import GapWatchdog
 
 __all__ = ["NodeRun", "main"]
 
@@ -303,7 +305,7 @@ class NodeRun:
             },
             **opts,
         )
-        self._step_wall = wall_ns()
+        self.wall0: dict[tuple[int, int], int] = {}  # (flow, tick) -> wall start
         self.engine = eng = Engine(
             pipe,
             ir,
@@ -321,6 +323,18 @@ class NodeRun:
             rt.flow for rt in self.local if callable(getattr(rt.flow, "safe_stop", None))
         ]
         eng.supervisor.rewire(self.actuators, [self.writer.fault, self._send_fault])
+        # Realtime flows on a Rate: the gap watchdog sees each tick's lateness at its
+        # step (a flow sharing the node can starve it), as on the trio backend.
+        self.watchdogs: dict[int, GapWatchdog] = {
+            rt.index: GapWatchdog(
+                eng.supervisor,
+                rt.name,
+                round(rt.flow.clock.period * 1e9),
+                max_missed_of(rt.flow),
+            )
+            for rt in self.local
+            if rt.flow.realtime and isinstance(rt.flow.clock, Rate)
+        }
         node_of = {f: n for n, d in wired["nodes"].items() for f in d["flows"]}
         sid: dict[str, str] = wired["streams"]
         # Streams this node sends, and receives.
@@ -475,7 +489,10 @@ class NodeRun:
         return DEFAULT_MAX_WAIT_NS
 
     def _wall_start(self, r: Any) -> int:
-        return self._step_wall
+        """Wall start of record ``r``, as ``_step`` measured it (records are logged
+        later, in batches: see ``_log_new``); a record made outside a step (a tick
+        skipped at the end) started when it ended."""
+        return self.wall0.pop((r[R.flow], r[R.tick]), r[R.wall_end])
 
     # -- engine hooks ------------------------------------------------------------------
     def _on_event(self, key: int, name: str) -> None:
@@ -987,6 +1004,11 @@ class NodeRun:
         from dora import Node
 
         self.node: Any = Node()
+        if self.watchdogs:
+            # This thread runs the node's realtime flows: SCHED_FIFO and 1 ns timer
+            # slack where permitted (dora's threads, made above, and the log
+            # writer's keep their priority).
+            elevate(self.name)
         # This thread's steps and sends are what the latency is made of; the log
         # writer's thread yields the GIL to it within 0.5 ms, not 5 (as on the trio
         # backend with a realtime thread).
@@ -1178,7 +1200,9 @@ class NodeRun:
                             self.lost.add(p)
                         break
                     self._poll_until(end)
-        self._step_wall = wall_ns()
+        self.wall0[(rt.index, rt.ticks)] = w0 = wall_ns()  # the tick it is about to get
+        if self.watchdogs and rt.index in self.watchdogs:
+            self.watchdogs[rt.index].tick(monotonic_ns() - deadline, key_tag(key), w0)
         if not late:
             rt.fast(key, t_ns)
         else:

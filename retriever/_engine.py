@@ -908,12 +908,14 @@ class Engine:
             self.log_next = w  # what record_next needs holds from here on (_PUBLISH)
 
     def write_step(self, rec: Raw) -> None:
-        """Log the record just appended, not its messages (the caller logged them)."""
+        """Log a record, not its messages (the caller logged them): the one just
+        appended, or (a backend that measures wall starts) any, later."""
         w = self.writer
         if self._log_bound is not w:
             self._log_bind(w)
+        hook = self._measured_wall_start
         try:
-            w.record(rec, self._wall_start(), None)
+            w.record(rec, self._wall_start() if hook is None else hook(rec), None)
         except LogError as e:
             self._log_failed(w, rec[2], e)
 

@@ -18,14 +18,26 @@ from retriever.testing import InMemoryActuator
 class Counter(Source):
     """Counts its ticks. ``fault_at`` (s): latch a "sensor" fault at that tick time;
     ``die_at`` (s): the node process exits at once there (a crash: no clean shutdown);
-    ``raise_at`` (s): the step raises there."""
+    ``raise_at`` (s): the step raises there; ``stall_at`` (s): the step takes
+    ``STALL_S`` of wall time there (changing no value)."""
+
+    STALL_S = 0.08
 
     def __init__(
-        self, fault_at: float = -1.0, die_at: float = -1.0, raise_at: float = -1.0
+        self,
+        fault_at: float = -1.0,
+        die_at: float = -1.0,
+        raise_at: float = -1.0,
+        stall_at: float = -1.0,
     ) -> None:
         self.fault_at, self.die_at, self.raise_at = fault_at, die_at, raise_at
+        self.stall_at = stall_at
 
     def step(self, inp: Any) -> float:
+        if self.stall_at >= 0 and abs(self.now - self.stall_at) < 1e-6:
+            import time
+
+            time.sleep(self.STALL_S)
         if self.raise_at >= 0 and self.now >= self.raise_at:
             raise ValueError(f"sensor broke at t={self.now}")
         if self.die_at >= 0 and self.now >= self.die_at:
@@ -79,10 +91,11 @@ def build(
     arm_hz: float = 100,
     realtime: bool = False,
     staleness: float | None = 0.1,
+    stall_at: float = -1.0,
 ) -> Pipeline:
-    sense = Counter(fault_at=fault_at, die_at=die_at, raise_at=raise_at, name="counter") @ Rate(
-        hz=50
-    )
+    sense = Counter(
+        fault_at=fault_at, die_at=die_at, raise_at=raise_at, stall_at=stall_at, name="counter"
+    ) @ Rate(hz=50)
     arm = (RealtimeArm if realtime else Arm)(marker, name="arm") @ Rate(hz=arm_hz)
     with Pipeline("DoraSafety") as pipe:
         sense.then(arm, sync=Latest(staleness=staleness))

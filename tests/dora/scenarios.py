@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import sys
+from itertools import pairwise
 from typing import Any
 
 from retriever import replay
@@ -75,12 +76,14 @@ def _marks(path: str) -> list[dict[str, Any]]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def _safety(out: str, until: float, **kw: Any) -> dict[str, Any]:
+def _safety(out: str, until: float, deploy: str | None = None, **kw: Any) -> dict[str, Any]:
     marker = os.path.join(out, "arm.marks")
     log = os.path.join(out, "safety.mcap")
-    res = flows.build(marker, **kw).run(backend="dora", until=until, log=log, max_wait=1.0)
+    res = flows.build(marker, **kw).run(
+        backend="dora", until=until, log=log, max_wait=1.0, deploy=deploy
+    )
     # The sim reference runs in this process: without the crash.
-    ref = {k: v for k, v in kw.items() if k != "die_at"}
+    ref = {k: v for k, v in kw.items() if k not in ("die_at", "stall_at")}
     sim = flows.build(os.path.join(out, "sim.marks"), **ref).run(until=until)
     arm = list(res.steps("arm"))
     from retriever.log import open as open_log
@@ -96,6 +99,9 @@ def _safety(out: str, until: float, **kw: Any) -> dict[str, Any]:
         "marks": _marks(marker),
         "arm_skips": [[r.tag[0], r.skipped] for r in arm if r.skipped],
         "arm_steps": len(arm),
+        # each record's own wall start (records are logged in batches, after the step)
+        "arm_walls_in_order": all(a.wall_start < b.wall_start for a, b in pairwise(arm))
+        and all(r.wall_start <= r.wall_end for r in arm),
         "arm_late": sum(1 for r in arm if r.late),
         "counter_steps": len(list(res.steps("counter"))),
         "nodes": res.stats["nodes"],
@@ -114,6 +120,15 @@ def death_run(out: str) -> dict[str, Any]:
 
 def realtime_run(out: str) -> dict[str, Any]:
     return _safety(out, 2.0, realtime=True, arm_hz=200, staleness=None)
+
+
+def starved_run(out: str) -> dict[str, Any]:
+    """The realtime arm (200 Hz) shares a node with the counter, whose step at t = 1 s
+    takes 80 ms: the arm's ticks after it start 16 periods late and more."""
+    deploy = os.path.join(out, "one_node.toml")
+    with open(deploy, "w") as f:
+        f.write('[[dora.nodes]]\nname = "robot"\nflows = ["counter", "arm"]\n')
+    return _safety(out, 2.0, deploy=deploy, realtime=True, arm_hz=200, staleness=None, stall_at=1.0)
 
 
 def _deploy(out: str, coordinator: str, nodes: list[tuple[str, list[str], str]]) -> str:
@@ -232,6 +247,7 @@ SCENARIOS = {
     "fault": fault_run,
     "death": death_run,
     "realtime": realtime_run,
+    "starved": starved_run,
 }
 
 if __name__ == "__main__":

@@ -57,13 +57,35 @@ def test_a_realtime_actuator_flow_with_its_driver_in_its_own_node(tmp_path) -> N
     r = scenario("realtime", str(tmp_path))
     assert r["nodes"]["arm"]["flows"] == ["arm"]
     assert r["arm_steps"] == 400 and r["counter_steps"] == 100
+    # on time: the gap watchdog, which runs in dora nodes too, saw no starved periods
     assert not r["faults"] and [m for m in r["marks"] if "safe_stop" in m] == []
+    assert r["arm_walls_in_order"]
     # Realtime flows never wait for inputs: what was not there in time (the counter's
     # watermark more than one arm period late, if ever) is "late", and the record says
     # what was consumed, so the merged log still replays exactly; without a late
     # input the trace is the sim's.
     assert r["arm_late"] < 100
     assert r["same"] or r["arm_late"] > 0, r["diff"]
+    assert r["divergences"] == 0
+
+
+def test_a_starved_realtime_flow_in_a_dora_node_faults_and_stops_its_arm(tmp_path) -> None:
+    """The gap watchdog (docs/design.md §5) runs in dora nodes too: a flow sharing the
+    node stalls it 80 ms, the realtime arm misses more than ``max_missed`` (3)
+    consecutive 5 ms periods, and that is a "deadline" fault: latched, the arm's safe
+    action, its later ticks skipped, the fault in the merged log."""
+    r = scenario("starved", str(tmp_path))
+    assert r["nodes"]["robot"]["flows"] == ["arm", "counter"]
+    deadline = [f for f in r["faults"] if f["kind"] == "deadline"]
+    assert [f["source"] for f in deadline] == ["arm"], r["faults"]
+    assert "missed 4 consecutive periods" in deadline[0]["cause"]
+    t_fault = deadline[0]["tag"][0]
+    assert 1_000_000_000 < t_fault < 1_200_000_000  # the ticks after the stall
+    assert deadline[0] in r["logged_faults"]
+    stops = [m for m in r["marks"] if "safe_stop" in m]
+    assert stops, r["marks"]
+    skipped = [t for t, why in r["arm_skips"] if why == "safety_latched"]
+    assert skipped and min(skipped) >= t_fault and len(skipped) >= 150  # to the end
     assert r["divergences"] == 0
 
 
