@@ -57,7 +57,7 @@ DEFAULT_MAX_WAIT_NS = 50_000_000
 #: again when an input ends the wait early (about 60 us per message, median over six
 #: paired runs of two plain dora nodes at 8 B: docs/dora.md "Waiting").
 WAKE = "wake"
-WAKE_MS = 10  # each tick costs every node a wake (~50 us of CPU here): not too often
+WAKE_MS = 10  # each tick wakes every node (a Python loop pass): not more often than needed
 WAKE_NS = WAKE_MS * 1_000_000
 WAKE_SLACK_NS = 1_000_000  # a deadline within WAKE_NS + this is waited for with a timeout
 RESCUE_NS = 2_000_000_000  # see _log_dead_inputs
