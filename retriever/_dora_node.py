@@ -42,8 +42,8 @@ from ._ir import GraphIR
 from ._logprogram import pipeline_from_log
 from ._osclock import monotonic_ns, sleep_until_ns, wall_ns
 from ._pipeline import BUILTIN_EVENTS
-from ._realtime import elevate, max_missed_of
 from ._records import MICRO_BITS, Fault, R, key_tag, tag_key
+from ._rtsched import elevate, max_missed_of
 from ._safety import GapWatchdog
 
 __all__ = ["NodeRun", "main"]

@@ -45,10 +45,11 @@ from ._ir import GraphIR
 from ._optional import require
 from ._osclock import OS_CLOCK
 from ._pipeline import BUILTIN_EVENTS, Pipeline
-from ._realtime import RealtimeLoop, elevate, max_missed_of
+from ._realtime import RealtimeLoop
 from ._records import MICRO_BITS, R, tag_key
 from ._result import KEEP_DEFAULT, RunResult
 from ._rtproc import ProcessFlow, SharedCounters
+from ._rtsched import elevate, max_missed_of
 from ._time import Clock, VirtualClock
 
 __all__ = ["LiveRunner", "run_trio"]

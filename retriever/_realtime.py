@@ -4,64 +4,23 @@ Both modes tick a ``Rate`` flow on absolute deadlines of the run's clock, check 
 gap watchdog before every step and stop at ``until`` or when asked; they differ only
 in what a tick does (the thread steps the shared engine; the process steps its copy
 and sends the record to the parent) and in the spin before each deadline (a spinning
-thread would hold the GIL). The OS set-up and its constants are named here once.
+thread would hold the GIL). The OS set-up of a realtime thread is ``_rtsched``'s.
 """
 
 from __future__ import annotations
 
-import ctypes
-import logging
-import os
 from collections.abc import Callable
 
 from ._clocks import Rate
 from ._records import MICRO_BITS
+from ._rtsched import DEFAULT_MAX_MISSED
 from ._safety import GapWatchdog, SafetySupervisor
 from ._time import Clock
 
-__all__ = [
-    "DEFAULT_MAX_MISSED",
-    "DEFAULT_SPIN_US",
-    "RealtimeLoop",
-    "elevate",
-]
+__all__ = ["DEFAULT_SPIN_US", "RealtimeLoop"]
 
-log = logging.getLogger("retriever.realtime")
-
-#: prctl(2) option: the thread's timer slack, in ns (1 ns: wake at the deadline).
-PR_SET_TIMERSLACK = 29
-#: SCHED_FIFO priority of realtime flows, above the minimum (leaves room below for
-#: the user's own helpers and above for the kernel's threaded IRQs).
-RT_PRIORITY_ABOVE_MIN = 10
-#: Consecutive missed periods the gap watchdog tolerates (``max_missed`` on a flow).
-DEFAULT_MAX_MISSED = 3
 #: Busy-wait this long before each deadline in process mode (``spin_us`` on a flow).
 DEFAULT_SPIN_US = 300
-
-
-def elevate(name: str) -> list[str]:
-    """Give the calling thread realtime scheduling: 1 ns timer slack and
-    ``SCHED_FIFO``. What is not permitted is logged as a warning (and returned), never
-    raised: the watchdog still reports a starved flow."""
-    problems = []
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) != 0:
-            problems.append(f"could not set timer slack (errno {ctypes.get_errno()})")
-    except (OSError, AttributeError) as e:
-        problems.append(f"could not set timer slack ({e})")
-    try:
-        prio = os.sched_get_priority_min(os.SCHED_FIFO) + RT_PRIORITY_ABOVE_MIN
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except OSError as e:
-        problems.append(f"SCHED_FIFO not permitted ({e}); running at normal priority")
-    for p in problems:
-        log.warning("realtime flow %s: %s", name, p)
-    return problems
-
-
-def max_missed_of(flow: object) -> int:
-    return int(getattr(flow, "max_missed", DEFAULT_MAX_MISSED))
 
 
 class RealtimeLoop:

@@ -47,8 +47,9 @@ from ._codec import decode, encode
 from ._engine import Engine, FlowRT
 from ._errors import ConfigError
 from ._osclock import wall_ns
-from ._realtime import DEFAULT_SPIN_US, RealtimeLoop, elevate, max_missed_of
+from ._realtime import DEFAULT_SPIN_US, RealtimeLoop
 from ._records import MICRO_BITS, MICRO_MAX, Fault, RawStep, key_tag, tag_key
+from ._rtsched import elevate, max_missed_of
 from ._safety import NEVER
 
 __all__ = ["ProcessFlow", "SharedCounters", "SlotRing"]
