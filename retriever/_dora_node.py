@@ -359,6 +359,8 @@ class NodeRun:
         self.inputs = {i: eng.streams[s] for s, i in sid.items() if i in set(me["inputs"])}
         self.early: dict[str, dict[int, tuple[int, int, Any]]] = {i: {} for i in self.inputs}
         self.gap_since: dict[str, int] = {}  # input -> when a message came after a gap
+        self.dora_errors = 0  # dora's error events other than a timed-out wait (status)
+        self.dora_error_msgs: list[str] = []
         # Received arrays leave dora's shared memory (_release_inputs): those no local
         # port can read again are dropped when the log needs no copy of them (their
         # producer logs IDs only), the others copied once a newer message arrived.
@@ -832,9 +834,14 @@ class NodeRun:
                 p = iid[2:]
                 if self.wm[p] < INF:
                     self.dead.add(p)
-        elif kind == "ERROR" and "fatal" in str(ev.get("error")):
-            # dora: the connection to this node's daemon broke (its machine is gone)
-            self.disconnected = str(ev.get("error")).splitlines()[0]
+        elif kind == "ERROR":
+            err = str(ev.get("error")).splitlines()[0]
+            if "fatal" in err:  # dora: the connection to this node's daemon broke
+                self.disconnected = err
+            elif "timed out" not in err:  # a timed-out wait is not an error here
+                self.dora_errors += 1
+                if len(self.dora_error_msgs) < 3:
+                    self.dora_error_msgs.append(err)
         elif kind == "STOP":
             if ev.get("id") == "ALL_INPUTS_CLOSED":  # upstream ended or died: run on
                 self.closed_by = "ALL_INPUTS_CLOSED"
@@ -1068,6 +1075,7 @@ class NodeRun:
         status["resent"] = self.resent
         status["pending_watermarks"] = {p: len(v) for p, v in sorted(self.wm_pending.items())}
         status["dead_inputs"] = sorted(self.dead)
+        status["dora_errors"] = [self.dora_errors, self.dora_error_msgs]
         status["lost_inputs"] = sorted(self.lost | set(self.timed_out))
         return status
 

@@ -241,9 +241,12 @@ def test_a_broken_daemon_connection_ends_the_node_as_disconnected() -> None:
     from retriever._dora_node import NodeRun
 
     node = NodeRun.__new__(NodeRun)  # only the event dispatch, no dora
-    node.disconnected = None
+    node.disconnected, node.dora_errors, node.dora_error_msgs = None, 0, []
     node._handle({"type": "ERROR", "error": "Timeout event stream error: Receiver timed out"})
-    assert node.disconnected is None  # a timed-out wait is not a lost daemon
+    assert node.disconnected is None and node.dora_errors == 0  # a timed-out wait
+    node._handle({"type": "ERROR", "error": "unrecognized node event: Reload\n..."})
+    assert node.disconnected is None  # any other error is counted, not dropped
+    assert (node.dora_errors, node.dora_error_msgs) == (1, ["unrecognized node event: Reload"])
     node._handle({"type": "ERROR", "error": "fatal event stream error: daemon channel broken\n..."})
     assert node.disconnected == "fatal event stream error: daemon channel broken"
 
