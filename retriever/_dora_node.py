@@ -218,17 +218,13 @@ def unpack_bundle(value: Any, head: str) -> tuple[list[tuple[str, int, int, int,
             buf, offset, size = big[at]
             at += 1
             if dt:
-                d = _DTYPE[dt]
-                arr = np.frombuffer(buf, dtype=d, count=size // d.itemsize, offset=offset)
-                if len(shape) != 1:
-                    arr = arr.reshape(shape)
+                arr = np.ndarray(shape, _DTYPE[dt], buf, offset)
                 arr.flags.writeable = False
                 out.append((iid, q, k, t, arr))
             else:
                 out.append((iid, q, k, t, _decoded(bytes(memoryview(buf)[offset : offset + size]))))
-        elif dt:  # a read-only view of the bytes
-            arr = np.frombuffer(inline, dtype=_DTYPE[dt])
-            out.append((iid, q, k, t, arr if len(shape) == 1 else arr.reshape(shape)))
+        elif dt:  # a view of the bytes: read-only, as they are
+            out.append((iid, q, k, t, np.ndarray(shape, _DTYPE[dt], inline)))
         else:
             out.append((iid, q, k, t, _decoded(inline)))
     return out, (w, wc, evs)
@@ -342,6 +338,7 @@ class NodeRun:
         self.out: list[tuple[Any, str]] = [(eng.streams[by_id[i]], i) for i in me["outputs"]]
         # The dora output (bundle) of each stream sent, and the streams of each received.
         self.bundle_out = {i: b for b, ss in me["bundles"].items() for i in ss}
+        self.out_bundles = [(stream, i, self.bundle_out[i]) for stream, i in self.out]
         self.bundle_from = {
             b: n for n, d in wired["nodes"].items() if n != name for b in d["bundles"]
         }
@@ -423,6 +420,11 @@ class NodeRun:
         self.count_keys = {n: [FAULTS, *outs] for n, outs in self.outputs_of.items()}
         self.heard = {
             n: [i for i in outs if i in self.inputs] for n, outs in self.outputs_of.items()
+        }
+        # ... and where each of those is in a promise's counts (_promise)
+        self.heard_at = {
+            n: [(i, 2 + j) for j, i in enumerate(outs) if i in self.inputs]
+            for n, outs in self.outputs_of.items()
         }
         self.dead: set[str] = set()  # input closed before its final watermark
         self.timed_out: dict[str, int] = {}  # node -> first missed wait (monotonic ns)
@@ -565,30 +567,33 @@ class NodeRun:
         that hears this node's control outputs, not while those nodes are handling the
         data: a second message at once would compete with them for the CPU, and a
         consumer that lost the data learns of it that much later (it asks again)."""
+        # one pass (this runs between a step and its consumers): the counts, and the
+        # new messages by bundle
         sent = self.sent
-        counts = [len(stream.keys) for stream, _ in self.out]
-        new = [(s, i, n) for (s, i), n in zip(self.out, counts, strict=True) if sent[i] < n]
-        if not new:
+        counts = [self.n_ev_sent, self.n_fault_sent]
+        bundles: dict[str, list[tuple[Any, str, int]]] = {}
+        for stream, i, b in self.out_bundles:
+            n = len(stream.keys)
+            counts.append(n)
+            q = sent[i]
+            if q < n:
+                msgs = bundles.get(b)
+                if msgs is None:
+                    msgs = bundles[b] = []
+                while q < n:
+                    msgs.append((stream, i, q))
+                    q += 1
+                sent[i] = n
+        if not bundles:
             if self.ev_queue:
                 self._flush_events()
             return
-        w = wc = evs = None
-        if promise is not None:
-            w = promise
-            wc = [self.n_ev_sent, self.n_fault_sent, *counts]
-        if self.ev_queue:
-            evs = [x for e in self.ev_queue for x in e]
-        bundles: dict[str, list[tuple[Any, str, int]]] = {}
-        for stream, i, n in new:
-            msgs = bundles.get(self.bundle_out[i])
-            if msgs is None:
-                msgs = bundles[self.bundle_out[i]] = []
-            msgs += [(stream, i, q) for q in range(sent[i], n)]
-            sent[i] = n
+        w, wc = promise, (None if promise is None else counts)
+        evs = [x for e in self.ev_queue for x in e] if self.ev_queue else None
         reached: set[str] = set()
         for b, msgs in bundles.items():
             self._send_bundle(b, msgs, (w, wc, evs))
-            reached |= self.bundle_to[b]
+            reached = reached | self.bundle_to[b] if reached else self.bundle_to[b]
         if w is not None and wc is not None and reached >= self.ctrl_to:
             self.ev_copies += self.ev_queue
             self.ev_queue = []
@@ -868,7 +873,23 @@ class NodeRun:
         """Take the watermark promise ``w`` (and the message ``counts`` it covers) a
         message of node ``p`` carries, if any; apply what can be applied."""
         if w is not None and counts is not None:
-            self.wm_pending[p].append(
+            pend = self.wm_pending[p]
+            if not pend and w > self.wm[p]:  # the usual case: complete on arrival
+                got = self.got
+                n_got_ev = self.got_ev.get(p)
+                if (n_got_ev is None or n_got_ev >= counts[0]) and self.got_faults.get(
+                    p, 0
+                ) >= counts[1]:
+                    for i, j in self.heard_at[p]:
+                        if got[i] < counts[j]:
+                            break
+                    else:
+                        self.wm[p] = w
+                        if self.timed_out:
+                            self.timed_out.pop(p, None)
+                        self.lost.discard(p)
+                        return
+            pend.append(
                 (
                     w,
                     counts[0],
@@ -880,9 +901,12 @@ class NodeRun:
 
     def _message(self, iid: str, q: int, k: int, t: int, v: Any) -> None:
         stream, early = self.inputs[iid], self.early[iid]
-        n = len(stream.keys)
-        if q == n and not early:  # the next one, none waiting: the usual case
-            stream.append(k, t, v)
+        keys = stream.keys
+        n = len(keys)
+        if q == n and not early and (not n or keys[-1] <= k):  # the usual case
+            stream.values.append(v)  # as Stream.append does, keys last
+            stream.ts.append(t)
+            keys.append(k)
             self.got[iid] = n + 1
             return
         if q < n:
@@ -1177,13 +1201,18 @@ class NodeRun:
             if prio:
                 payload[0] += 1
                 self._push_rate(payload)
-                due.extend(rt for rt in payload[4] if rt not in due)
+                flows = payload[4]
             else:
                 self._pending.discard((key, payload))
-                builtin_event(self.engine.supervisor, key, payload)
-                due.extend(rt for rt in self.subs.get(payload, ()) if rt not in due)
-        due.sort(key=lambda rt: rt.index)
-        self.remaining = list(due)
+                if payload in BUILTIN_EVENTS:
+                    builtin_event(self.engine.supervisor, key, payload)
+                flows = self.subs.get(payload, ())
+            for rt in flows:
+                if rt not in due:
+                    due.append(rt)
+        if len(due) > 1:
+            due.sort(key=lambda rt: rt.index)
+        self.remaining = due[:]
         for rt in due:
             self._step(rt, key, t_ns, deadline)
         self.cur_key = INF

@@ -711,9 +711,10 @@ class Engine:
         late: tuple[str, ...] | None = None,
         out_key: int | None = None,
     ) -> None:
-        """The one publish-and-record step of every path (generic, generated, live,
-        realtime thread): check and append each output (:meth:`checked`), emit the
-        events at the output tag, append the :class:`RawStep` and log it."""
+        """The publish-and-record step of a multi-output flow on every path (generic,
+        live, realtime thread; a generated step inlines it: ``_simfast``): check and
+        append each output (:meth:`checked`), emit the events at the output tag,
+        append the :class:`RawStep` and log it."""
         out_rec: Any = None
         if outs or events:
             if out_key is None:

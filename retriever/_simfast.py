@@ -3,11 +3,11 @@
 For a flow whose inputs are all plain ``Latest()`` edges (no staleness contract), the
 engine runs a step function generated here with the input loop unrolled and every
 stream column bound as a local — the same technique ``collections.namedtuple`` and
-``dataclasses`` use. A flow with the single output ``"out"`` also has its publish
-inlined; one with several outputs publishes through ``Engine.publish`` (its outputs
-read by ``_runtime.step_outputs``, as on the generic path). The semantics are those of
-``_edges.LatestPort`` and ``_engine.Engine.run_step``; the property tests check the
-result against an independent reference evaluator.
+``dataclasses`` use. Its publish is inlined too: for the single output ``"out"``, and
+unrolled over the declared outputs of a flow with several (as ``Engine.publish``, the
+generic path's, does it). The semantics are those of ``_edges.LatestPort`` and
+``_engine.Engine.run_step``; the property tests check the result against an
+independent reference evaluator.
 """
 
 from __future__ import annotations
@@ -153,32 +153,107 @@ _SELECT = """\
                 v{i} = d{i}
 """
 
-# A flow with several outputs: they are read (and checked against the declared ones)
-# inside the step's try, as call_step does, and published by the engine's one
-# multi-output path.
-_OUTPUTS_MULTI = "\n            outs = step_outputs(ctx, ret)"
-_PUBLISH_MULTI = "    runner.publish(rt, tick, key, t_ns, sels, outs, evs)\n"
+# A flow with several outputs, unrolled over its declared outputs: they are read
+# (their names checked against the declared ones, as ``step_outputs`` does: it raises
+# the contract error) inside the step's try, and published as ``Engine.publish`` does
+# (the one multi-output path of every other step): in declared order, an output whose
+# value is None not published, the output tag computed only when something is.
+_OUTPUTS_MULTI = """
+            if ret is not None and (type(ret) is not dict or not ret.keys() <= outset):
+                step_outputs(ctx, ret)  # the contract error (or a dict subclass: fine)"""
 
-_FACTORIES: dict[tuple[int, bool, bool, bool, bool], Callable[..., Callable[[int, int], None]]] = {}
+_BIND_MULTI = """\
+    outset = frozenset(ctx.outputs)
+    raw_append = runner.raw.append
+    emit, checked, out_key_of = runner.emit_event, runner.checked, runner.out_key
+    taps = runner.taps
+    index = rt.index
+"""
+_BIND_OUT = """\
+    o{j} = ctx.outputs[{j}]
+    s{j} = rt.out_streams[o{j}]
+    ok{j}, ot{j}, ov{j} = s{j}.keys, s{j}.ts, s{j}.values
+"""
+_PUBLISH_MULTI = Template("""\
+    out_rec = None
+    if ret is not None:
+$gets
+        have = $have
+    else:
+        $nones = None
+        have = False
+    if have or evs:
+        out_key = key + 1 if $zero_lat else out_key_of(rt, key, t_ns)
+        pairs = []
+$appends
+        if pairs:
+            out_rec = tuple(pairs)
+        for ev in evs or ():
+            emit(out_key, ev)
+    rec = (index, tick, key, None, sels, out_rec, evs, detail, time_ns(), late)  # RawStep
+    raw_append(rec)
+    if runner.writer is not None:
+        runner._log_step(rec)
+""")
+_APPEND_OUT = """\
+        if v{j} is not None:
+            if {checks} or type(v{j}) not in plain:
+                if type(v{j}) is ndarray and not {checks}:
+                    v{j}.flags.writeable = False  # outputs are immutable
+                else:
+                    v{j} = checked(rt, o{j}, v{j}, key, tick)
+            if not {checks} or v{j} is not dropped:
+                r = len(ok{j})
+                ov{j}.append(v{j})
+                ot{j}.append(t_ns)
+                ok{j}.append(out_key)  # last: a reader finds a message by its key
+                pairs.append((s{j}, r))
+                if taps:
+                    runner.tap(s{j}, r)
+"""
+
+
+def _publish_multi(nouts: int, checks: bool, zero_lat: bool) -> tuple[str, str]:
+    """The bindings and the publish code of a flow with ``nouts`` declared outputs."""
+    js = range(nouts)
+    bind = _BIND_MULTI + "".join(_BIND_OUT.format(j=j) for j in js)
+    publish = _PUBLISH_MULTI.substitute(
+        gets="".join(f"        v{j} = ret.get(o{j})\n" for j in js).rstrip("\n") or "        pass",
+        have=" or ".join(f"v{j} is not None" for j in js) or "False",
+        nones=" = ".join(f"v{j}" for j in js) or "_",
+        zero_lat=repr(zero_lat),
+        appends="".join(_APPEND_OUT.format(j=j, checks=checks) for j in js).rstrip("\n")
+        or "        pass",
+    )
+    return bind, publish
+
+
+_FACTORIES: dict[
+    tuple[int, bool, bool, bool, int | None], Callable[..., Callable[[int, int], None]]
+] = {}
 
 
 def _factory(
-    nports: int, actuator: bool, checks: bool, zero_lat: bool, multi: bool
+    nports: int, actuator: bool, checks: bool, zero_lat: bool, nouts: int | None
 ) -> Callable[..., Callable[[int, int], None]]:
-    spec = (nports, actuator, checks, zero_lat, multi)
+    """The maker of the step function of a flow with ``nports`` inputs and ``nouts``
+    declared outputs (None: the one output ``"out"``)."""
+    spec = (nports, actuator, checks, zero_lat, nouts)
     fn = _FACTORIES.get(spec)
     if fn is None:
         bind = "".join(f"    k{i}, vs{i}, d{i} = inputs[{i}]\n" for i in range(nports))
         select = "".join(_SELECT.format(i=i) for i in range(nports))
         tup = lambda name: "".join(f"{name}{i}, " for i in range(nports))  # noqa: E731
-        if multi:
-            publish = _PUBLISH_MULTI
+        multi = nouts is not None
+        if nouts is not None:
+            bind_out, publish = _publish_multi(nouts, checks, zero_lat)
         else:
+            bind_out = _BIND
             publish = _PUBLISH.substitute(
                 unset="True", zero_lat=repr(zero_lat), checks=repr(checks), order="False"
             )
         src = _TEMPLATE.format(
-            bind_out="" if multi else _BIND,
+            bind_out=bind_out,
             outputs=_OUTPUTS_MULTI if multi else "",
             actuator=repr(actuator),
             bind=bind,
@@ -190,7 +265,7 @@ def _factory(
         )
         ns = _namespace()
         name = (
-            f"<retriever plain step, {nports} inputs, {actuator=} {checks=} {zero_lat=} {multi=}>"
+            f"<retriever plain step, {nports} inputs, {actuator=} {checks=} {zero_lat=} {nouts=}>"
         )
         exec(compile(src, name, "exec"), ns)
         fn = _FACTORIES[spec] = ns["make"]
@@ -229,5 +304,6 @@ def make_out_publisher(rt: Any, runner: Any) -> Callable[..., None]:
 def make_plain_step(rt: Any, runner: Any, lazy_meta: type) -> Callable[[int, int], None]:
     """A step function for ``rt`` (see module docstring)."""
     inputs = tuple((s.keys, s.values, d) for s, d in rt.plain_inputs)
-    make = _factory(len(inputs), rt.actuator, rt.checks, rt.zero_latency, rt.ctx.multi)
+    nouts = len(rt.ctx.outputs) if rt.ctx.multi else None
+    make = _factory(len(inputs), rt.actuator, rt.checks, rt.zero_latency, nouts)
     return make(rt, runner, inputs, lazy_meta)
