@@ -219,7 +219,7 @@ def unpack_bundle(value: Any, head: str) -> tuple[list[tuple[str, int, int, int,
             at += 1
             if dt:
                 arr = np.ndarray(shape, _DTYPE[dt], buf, offset)
-                arr.flags.writeable = False
+                arr.setflags(write=False)
                 out.append((iid, q, k, t, arr))
             else:
                 out.append((iid, q, k, t, _decoded(bytes(memoryview(buf)[offset : offset + size]))))
@@ -865,8 +865,15 @@ class NodeRun:
                 self._message(iid, q, k, t, v)
         p = self.bundle_from[b]
         if evs and p in self.ev_ahead:
+            got_ev = self.got_ev
             for j in range(0, len(evs), 3):
-                self._event(p, evs[j], evs[j + 1], evs[j + 2])
+                i, key, name = evs[j], evs[j + 1], evs[j + 2]
+                if i == got_ev[p] and not self.ev_ahead[p]:  # the next one (as _event)
+                    got_ev[p] = i + 1
+                    if self.subs.get(name) or name in BUILTIN_EVENTS:
+                        self._push_event(key, name)
+                else:
+                    self._event(p, i, key, name)
         self._promise(p, w, wc)
 
     def _promise(self, p: str, w: int | None, counts: list[int] | None) -> None:

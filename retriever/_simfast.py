@@ -40,7 +40,7 @@ _PUBLISH = Template("""\
         if ret is not None:
             if $checks or type(ret) not in plain:
                 if type(ret) is ndarray and not $checks:
-                    ret.flags.writeable = False  # outputs are immutable
+                    ret.setflags(write=False)  # outputs are immutable
                 else:
                     ret = checked(rt, "out", ret, key, tick)  # containers, NaN, chunk edges
             if not $checks or ret is not dropped:
@@ -199,7 +199,7 @@ _APPEND_OUT = """\
         if v{j} is not None:
             if {checks} or type(v{j}) not in plain:
                 if type(v{j}) is ndarray and not {checks}:
-                    v{j}.flags.writeable = False  # outputs are immutable
+                    v{j}.setflags(write=False)  # outputs are immutable
                 else:
                     v{j} = checked(rt, o{j}, v{j}, key, tick)
             if not {checks} or v{j} is not dropped:
