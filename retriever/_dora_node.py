@@ -70,12 +70,16 @@ SWITCH_INTERVAL_S = 0.0005
 CTRL_DEFER_NS = 2_000_000
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
 BUNDLE_MAX = 64  # messages per dora message
-INLINE_MAX = 256  # values up to this many bytes travel in the metadata (as hex)
+#: The value bytes a dora message carries in its metadata (as hex), at most: those of
+#: a value below dora's shared-memory threshold go through the daemon in any case, and
+#: the Arrow payload path costs more (pyarrow buffers on each side: 85 us per 1 KB
+#: message here, measured in paired runs).
+INLINE_MAX = SHM_MIN_BYTES - 1
 RELEASE_BACKLOG = 1  # superseded arrays a stream may hold in shared memory between steps
 NACK_AFTER_NS = 30_000_000  # a message this overdue is asked for again
 NACK_GAP_NS = 5_000_000  # a message missing this long after a later one came: see _repair
-NACK_MAX = 256  # sequence numbers per nack  # from the last node up to t = 0
-START_TIMEOUT_NS = 60_000_000_000
+NACK_MAX = 256  # sequence numbers per nack
+START_TIMEOUT_NS = 60_000_000_000  # for every node to be ready and t = 0 named
 
 
 class _Released:
@@ -108,10 +112,11 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
     numpy array travels as its own bytes (``dtype`` is its ``dtype.str``, ``shape`` a
     list), a Python int (within 64 bits), float or bool as itself in ``inline``
     (``dtype`` ``"="``: msgpack keeps its type and value), anything else as its codec
-    bytes (``dtype`` ``""``). Values up to
-    ``INLINE_MAX`` bytes are ``inline``; larger ones (``inline`` nil) are the payload,
-    zero-copy: the one array itself, or a struct array with a field per value, each a
-    one-element list of its bytes."""
+    bytes (``dtype`` ``""``). Values are ``inline`` in order while the message's
+    inline bytes stay within ``INLINE_MAX``; the others (``inline`` nil) are the
+    payload, zero-copy: the one array itself, or a struct array with a field per value,
+    each a one-element list of its bytes."""
+    room = INLINE_MAX  # inline bytes left
     rows: list[tuple[Any, ...]] = []
     big: list[Any] = []  # pyarrow buffers over the values' own bytes
     for stream, i, q in msgs:
@@ -123,16 +128,26 @@ def pack_bundle(pa: Any, msgs: list[tuple[Any, str, int]], extra: Extra) -> tupl
         dt = tv is np.ndarray and _DTYPE_STR[v.dtype]
         if dt:
             shape = v.shape
-            if v.nbytes <= INLINE_MAX:
+            nb = v.nbytes
+            if nb <= room:
                 inline: bytes | None = v.tobytes()
+                room -= nb
             else:
                 inline = None
-                big.append(pa.py_buffer(v if v.flags.c_contiguous else np.ascontiguousarray(v)))
+                # its own bytes if C-contiguous: below 2-D, as any contiguous array
+                # is (py_buffer refuses one that is not; reading the flags costs more)
+                try:
+                    if v.ndim > 1 and not v.flags.c_contiguous:
+                        raise BufferError
+                    big.append(pa.py_buffer(v))
+                except (BufferError, ValueError):  # ValueError: py_buffer's refusal
+                    big.append(pa.py_buffer(np.ascontiguousarray(v)))
         else:
             data = encode(v)
             dt, shape = "", None
-            if len(data) <= INLINE_MAX:
+            if len(data) <= room:
                 inline = data
+                room -= len(data)
             else:
                 inline = None
                 big.append(pa.py_buffer(data))

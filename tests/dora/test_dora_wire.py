@@ -23,6 +23,8 @@ VALUES = [
     np.arange(INLINE_MAX + 1, dtype=np.uint8),  # just past inline
     np.arange(100_000, dtype=np.float64).reshape(1000, 100),
     np.arange(2000.0)[::2],  # large, not contiguous: sent as a contiguous copy
+    np.arange(6.0).reshape(2, 3).T,  # Fortran-ordered: contiguous, but not C order
+    np.arange(2000.0).reshape(40, 50).T,  # large, Fortran-ordered
     np.arange(1000, dtype=">f8"),  # large codec bytes
     1234567890123456,  # a Python int, float or bool travels as itself
     -1.5,
@@ -91,6 +93,16 @@ def test_small_values_travel_in_the_header_alone() -> None:
     assert len(payload) == 0
     msgs, _ = unpack_bundle(payload, head)
     assert all(_same(v, m[4]) for v, m in zip(values, msgs, strict=True))
+
+
+def test_a_message_inlines_values_while_its_inline_bytes_last() -> None:
+    half = np.arange(INLINE_MAX // 2 + 1, dtype=np.uint8)
+    values = [half, half + 1, 7]  # the second no longer fits: it is the payload
+    payload, head = pack_bundle(pa, _bundle(values), NO_EXTRA)
+    assert len(payload) == half.nbytes
+    msgs, _ = unpack_bundle(payload, head)
+    assert all(_same(v, m[4]) for v, m in zip(values, msgs, strict=True))
+    assert np.shares_memory(msgs[1][4], np.asarray(payload.buffers()[1]))
 
 
 def test_a_malformed_dtype_is_refused() -> None:
