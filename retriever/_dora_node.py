@@ -49,7 +49,6 @@ from ._safety import GapWatchdog
 __all__ = ["NodeRun", "main"]
 
 INF = 1 << 62
-FAULTS = "!faults"  # the faults' entry in a watermark's message counts
 DEFAULT_MAX_WAIT_NS = 50_000_000
 #: Every node hears dora's timer at this period (input ``WAKE``), so a wait with no
 #: deadline this close blocks in ``next()`` without a timeout. A timeout costs: dora
@@ -406,9 +405,10 @@ class NodeRun:
         # The nodes that hear this node's watermark (on "wm", or as a promise with data)
         self.wm_to = {n for n, d in wired["nodes"].items() if name in d["wm_from"]}
         self.wm = {p: -1 for p in self.wm_from}
-        self.wm_pending: dict[str, list[tuple[int, int, dict[str, int], int]]] = {
-            p: [] for p in self.wm_from
-        }
+        # per producer: its watermarks still waiting for messages, as (watermark, the
+        # message counts it covers, arrived monotonic ns); counts as a promise carries
+        # them: [events, faults, one per output of that producer]
+        self.wm_pending: dict[str, list[tuple[int, list[int], int]]] = {p: [] for p in self.wm_from}
         self.got: dict[str, int] = dict.fromkeys(self.inputs, 0)
         # Events heard, by producer node: each comes twice (in the data message of the
         # step that emitted it, to be early, and on the lossless "ev" output), by index:
@@ -430,13 +430,8 @@ class NodeRun:
         self.events_from = list(me["events_from"])
         self.outputs_of = {n: d["outputs"] for n, d in wired["nodes"].items()}
         self.producer_of = {i: n for n, outs in self.outputs_of.items() for i in outs}
-        # per producer node: the names of a watermark's message counts, and which of
-        # its outputs this node receives
-        self.count_keys = {n: [FAULTS, *outs] for n, outs in self.outputs_of.items()}
-        self.heard = {
-            n: [i for i in outs if i in self.inputs] for n, outs in self.outputs_of.items()
-        }
-        # ... and where each of those is in a promise's counts (_promise)
+        # per producer node: the outputs this node receives, and where each one's count
+        # is in a watermark's message counts
         self.heard_at = {
             n: [(i, 2 + j) for j, i in enumerate(outs) if i in self.inputs]
             for n, outs in self.outputs_of.items()
@@ -738,24 +733,34 @@ class NodeRun:
         pend = self.wm_pending[p]
         if not pend:
             return
-        got, heard = self.got, self.heard[p]
         best = self.wm[p]
-        n_got_ev = self.got_ev.get(p)
-        for wm, n_ev, counts, _ in pend:
-            if wm <= best or (n_got_ev is not None and n_got_ev < n_ev):
-                continue
-            if self.got_faults.get(p, 0) < counts[FAULTS]:
-                continue  # a fault it latched before this watermark: take it first
-            for i in heard:
-                if got[i] < counts[i]:
-                    break
-            else:
+        for wm, counts, _ in pend:
+            if wm > best and self._covered(p, counts):
                 best = wm
         if best > self.wm[p]:
-            self.wm[p] = best
-            self.timed_out.pop(p, None)
-            self.lost.discard(p)
+            self._raise_wm(p, best)
         self.wm_pending[p] = [e for e in pend if e[0] > best]
+
+    def _covered(self, p: str, counts: list[int]) -> bool:
+        """Whether everything a watermark of ``p`` counts has arrived: its events, the
+        faults it latched before it (taken first), the messages of each output heard."""
+        n_got_ev = self.got_ev.get(p)
+        if n_got_ev is not None and n_got_ev < counts[0]:
+            return False
+        if self.got_faults.get(p, 0) < counts[1]:
+            return False
+        got = self.got
+        # a loop, not all(...): a generator is one more code object on the path from
+        # a message to its step, 5-7 us there (measured), as each runs cold
+        for i, j in self.heard_at[p]:  # noqa: SIM110
+            if got[i] < counts[j]:
+                return False
+        return True
+
+    def _raise_wm(self, p: str, wm: int) -> None:
+        self.wm[p] = wm
+        self.timed_out.pop(p, None)
+        self.lost.discard(p)
 
     def _repair(self) -> None:
         """Ask producers to resend data messages that were sent but have not arrived
@@ -775,12 +780,11 @@ class NodeRun:
             if now - since >= NACK_GAP_NS:
                 self._nack(i, max(self.early[i]), now)
         for p, pend in self.wm_pending.items():
-            if not pend or p in self.dead or now - pend[0][3] < NACK_AFTER_NS:
+            if not pend or p in self.dead or now - pend[0][2] < NACK_AFTER_NS:
                 continue
-            newest = max(pend, key=lambda e: e[0])
-            for i, n in newest[2].items():
-                if i in self.got:
-                    self._nack(i, n, now)
+            newest = max(pend, key=lambda e: e[0])[1]
+            for i, j in self.heard_at[p]:
+                self._nack(i, newest[j], now)
 
     def _nack(self, i: str, upto: int, now: int) -> None:
         """Ask for the messages of input ``i`` before ``upto`` that have not arrived,
@@ -820,17 +824,8 @@ class NodeRun:
                 self._bundle(iid, ev["value"], md)
             elif iid.startswith("w_"):
                 p = iid[2:]
-                vals = ev["value"].to_pylist()
-                outs = self.outputs_of[p]
-                self.wm_pending[p].append(
-                    (
-                        vals[0],
-                        vals[1],
-                        dict(zip([FAULTS, *outs], vals[2:], strict=True)),
-                        monotonic_ns(),
-                    )
-                )
-                self._apply_wm(p)
+                vals = ev["value"].to_pylist()  # the watermark, then its counts
+                self._promise(p, vals[0], vals[1:])
             elif iid.startswith("e_"):
                 p = iid[2:]
                 for i, key, name in zip(md["i"], ev["value"].to_pylist(), md["n"], strict=True):
@@ -880,15 +875,8 @@ class NodeRun:
                 self._message(iid, q, k, t, v)
         p = self.bundle_from[b]
         if evs and p in self.ev_ahead:
-            got_ev = self.got_ev
             for j in range(0, len(evs), 3):
-                i, key, name = evs[j], evs[j + 1], evs[j + 2]
-                if i == got_ev[p] and not self.ev_ahead[p]:  # the next one (as _event)
-                    got_ev[p] = i + 1
-                    if self.subs.get(name) or name in BUILTIN_EVENTS:
-                        self._push_event(key, name)
-                else:
-                    self._event(p, i, key, name)
+                self._event(p, evs[j], evs[j + 1], evs[j + 2])
         self._promise(p, w, wc)
 
     def _promise(self, p: str, w: int | None, counts: list[int] | None) -> None:
@@ -896,39 +884,17 @@ class NodeRun:
         message of node ``p`` carries, if any; apply what can be applied."""
         if w is not None and counts is not None:
             pend = self.wm_pending[p]
-            if not pend and w > self.wm[p]:  # the usual case: complete on arrival
-                got = self.got
-                n_got_ev = self.got_ev.get(p)
-                if (n_got_ev is None or n_got_ev >= counts[0]) and self.got_faults.get(
-                    p, 0
-                ) >= counts[1]:
-                    for i, j in self.heard_at[p]:
-                        if got[i] < counts[j]:
-                            break
-                    else:
-                        self.wm[p] = w
-                        if self.timed_out:
-                            self.timed_out.pop(p, None)
-                        self.lost.discard(p)
-                        return
-            pend.append(
-                (
-                    w,
-                    counts[0],
-                    dict(zip(self.count_keys[p], counts[1:], strict=True)),
-                    monotonic_ns(),
-                )
-            )
+            if not pend and w > self.wm[p] and self._covered(p, counts):
+                self._raise_wm(p, w)  # the usual case: complete on arrival
+                return
+            pend.append((w, counts, monotonic_ns()))
         self._apply_wm(p)
 
     def _message(self, iid: str, q: int, k: int, t: int, v: Any) -> None:
         stream, early = self.inputs[iid], self.early[iid]
-        keys = stream.keys
-        n = len(keys)
-        if q == n and not early and (not n or keys[-1] <= k):  # the usual case
-            stream.values.append(v)  # as Stream.append does, keys last
-            stream.ts.append(t)
-            keys.append(k)
+        n = len(stream.keys)
+        if q == n and not early:  # the next one, none waiting: the usual case
+            stream.append(k, t, v)
             self.got[iid] = n + 1
             return
         if q < n:

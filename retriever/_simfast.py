@@ -244,7 +244,6 @@ def _factory(
         bind = "".join(f"    k{i}, vs{i}, d{i} = inputs[{i}]\n" for i in range(nports))
         select = "".join(_SELECT.format(i=i) for i in range(nports))
         tup = lambda name: "".join(f"{name}{i}, " for i in range(nports))  # noqa: E731
-        multi = nouts is not None
         if nouts is not None:
             bind_out, publish = _publish_multi(nouts, checks, zero_lat)
         else:
@@ -254,7 +253,7 @@ def _factory(
             )
         src = _TEMPLATE.format(
             bind_out=bind_out,
-            outputs=_OUTPUTS_MULTI if multi else "",
+            outputs="" if nouts is None else _OUTPUTS_MULTI,
             actuator=repr(actuator),
             bind=bind,
             select=select,

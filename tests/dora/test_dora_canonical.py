@@ -219,12 +219,13 @@ def test_a_message_lost_mid_stream_is_asked_for_again(monkeypatch) -> None:
     node.gap_since, node.producer_of = {}, {"m0": "cam"}  # (no gap rule here: see below)
     sent: list[dict] = []
     node._out = lambda output, data, md=None: sent.append({"output": output, **md})
-    node.wm_pending = {"cam": []}
+    node.wm_pending, node.heard_at = {"cam": []}, {"cam": [("m0", 2)]}
     period = 5_000_000
     for k in range(10):  # a promise every 5 ms, each counting the messages up to k + 6
         now[0] = k * period
         node.early["m0"][k + 6] = (k, k, None)  # every later message arrives
-        node.wm_pending["cam"].append(((k + 6) << 20, 0, {"m0": k + 6}, now[0]))
+        # counts: no events, no faults, messages of m0 (the producer's one output)
+        node.wm_pending["cam"].append(((k + 6) << 20, [0, 0, k + 6], now[0]))
         node._repair()
         if now[0] < NACK_AFTER_NS:
             assert sent == []
@@ -233,6 +234,31 @@ def test_a_message_lost_mid_stream_is_asked_for_again(monkeypatch) -> None:
     now[0] = 30_000_000 + NACK_AFTER_NS
     node._repair()
     assert len(sent) == 2 and node.nacks == 2  # and again while it does not come
+
+
+def test_a_watermark_applies_only_once_what_it_counts_has_arrived() -> None:
+    """A promise counts the producer's events, faults and messages per output: applied
+    at once when all have arrived, else kept until they have (then the newest such)."""
+    from retriever._dora_node import NodeRun
+
+    node = NodeRun.__new__(NodeRun)  # only the watermark bookkeeping, no dora
+    node.wm, node.wm_pending, node.timed_out, node.lost = {"cam": -1}, {"cam": []}, {}, set()
+    node.got_ev, node.got_faults, node.got = {"cam": 1}, {}, {"m0": 3, "m1": 0}
+    node.heard_at = {"cam": [("m0", 3)]}  # cam's outputs: another (not heard here), m0
+    node._promise("cam", 10, [1, 0, 99, 3])  # all there: applied, nothing kept
+    assert node.wm["cam"] == 10 and node.wm_pending["cam"] == []
+    node.timed_out["cam"] = 5
+    node._promise("cam", 20, [1, 0, 99, 4])  # message 3 of m0 is missing
+    node._promise("cam", 30, [2, 0, 99, 4])  # ... and event 1
+    node._promise("cam", 40, [1, 1, 99, 4])  # a fault (its events are there)
+    assert node.wm["cam"] == 10 and len(node.wm_pending["cam"]) == 3
+    node.got["m0"] = 4
+    node._apply_wm("cam")
+    assert node.wm["cam"] == 20 and [e[0] for e in node.wm_pending["cam"]] == [30, 40]
+    assert "cam" not in node.timed_out  # a watermark that moves clears a missed wait
+    node.got_ev["cam"], node.got_faults["cam"] = 2, 1
+    node._apply_wm("cam")
+    assert node.wm["cam"] == 40 and node.wm_pending["cam"] == []
 
 
 def test_a_broken_daemon_connection_ends_the_node_as_disconnected() -> None:
