@@ -2,6 +2,7 @@
 
     python benchmarks/bench_memory.py [--minutes 10] [--no-log]
     python benchmarks/bench_memory.py --read LOG [LOG ...]
+    python benchmarks/bench_memory.py --backend dora [--minutes 10]
 
 Each measurement is a fresh subprocess (peak RSS of the whole run, ``ru_maxrss``): the
 canonical agent of ``deploy/agents/canonical.py`` on the sim backend for ``--minutes``
@@ -16,6 +17,10 @@ held at once is printed). Peak RSS should not grow with the log (docs/replay.md,
 "Memory"). ``--log-dir DIR`` keeps the logs there (``none3600.mcap`` after
 ``--minutes 60``); ``--read`` measures those three on logs already written (the
 canonical agent's).
+
+``--backend dora`` runs the agent live on dora instead (in a private network namespace,
+docs/dora.md; ``--minutes`` of wall time, and the shorter run as above), and reports
+each node's peak RSS and its growth per hour (docs/dora.md, "Memory").
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,10 +43,15 @@ from retriever._program import load_module
 
 canonical = load_module("deploy/agents/canonical.py")
 what, until, keep, log = sys.argv[1], float(sys.argv[2]), sys.argv[3], sys.argv[4] or None
+backend = sys.argv[5]
 t0 = time.perf_counter()
 if what == "run":
-    res = canonical.build().run(until=until, keep=keep, log=log, events=[(12.5, "teleop_event")])
+    res = canonical.build().run(
+        backend=backend, until=until, keep=keep, log=log, events=[(12.5, "teleop_event")]
+    )
     out = {"steps": sum(c["steps"] for c in res.counts.values())}
+    if backend == "dora":
+        out["nodes"] = {n: s.get("max_rss_mb") for n, s in sorted(res.stats["nodes"].items())}
 elif what == "open":
     import retriever.log as rlog
     out = {"steps": rlog.open(log).step_count()}
@@ -57,18 +68,41 @@ print(json.dumps(out))
 """
 
 
-def child(what: str, until: float, keep: str, log: str) -> dict[str, float]:
-    p = subprocess.run(
-        [sys.executable, "-c", _CHILD, what, str(until), keep, log],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+def child(what: str, until: float, keep: str, log: str, backend: str = "sim") -> dict[str, Any]:
+    argv = [sys.executable, "-c", _CHILD, what, str(until), keep, log, backend]
+    if backend == "dora":  # dora scouts by multicast: only in a namespace of its own
+        sys.path.insert(0, str(ROOT / "experiments"))
+        import _netns  # experiments/_netns.py
+
+        os.chdir(ROOT)
+        p = _netns.run_isolated(argv, timeout=3 * until + 300)
+    else:
+        p = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, check=False)
     if p.returncode != 0:
-        raise SystemExit(f"bench_memory: the {what} child failed:\n{p.stderr}")
-    out: dict[str, float] = json.loads(p.stdout)
+        raise SystemExit(f"bench_memory: the {what} child failed:\n{p.stderr[-4000:]}")
+    out: dict[str, Any] = json.loads(p.stdout.strip().splitlines()[-1])
     return out
+
+
+def dora_nodes(short_s: float, long_s: float, d: str) -> None:
+    """Each dora node's peak RSS in a short and a long live run, and the growth."""
+    print("canonical agent, dora backend (live: run s = wall s), with a log")
+    runs = []
+    for until in (short_s, long_s):
+        r = child("run", until, "none", os.path.join(d, f"dora{until:g}.mcap"), "dora")
+        runs.append(r)
+        print(f"  {until:g} s: {r['steps']:.0f} steps in {r['s']:.1f} s", flush=True)
+    print(f"{'node':22} {'peak MB':>8} {'peak MB':>8}   MB/hour")
+    print(f"{'':22} {short_s:>7g}s {long_s:>7g}s")
+    for n in runs[1]["nodes"]:
+        a, b = runs[0]["nodes"].get(n), runs[1]["nodes"][n]
+        if a is None or b is None:
+            print(f"{n:22} {a!s:>8} {b!s:>8}   (no status: the node died)")
+            continue
+        slope = (b - a) / (long_s - short_s) * 3600
+        print(f"{n:22} {a:>8.1f} {b:>8.1f} {slope:9.1f}")
+    a, b = runs[0]["rss_mb"], runs[1]["rss_mb"]
+    print(f"{'(the launcher)':22} {a:>8.1f} {b:>8.1f} {(b - a) / (long_s - short_s) * 3600:9.1f}")
 
 
 def read_back(logs: list[str]) -> None:
@@ -94,16 +128,22 @@ def main() -> None:
     ap.add_argument("--no-log", action="store_true", help="run without writing a log")
     ap.add_argument("--read", nargs="+", metavar="LOG", help="only read back these logs")
     ap.add_argument("--log-dir", help="write the logs here and keep them")
+    ap.add_argument("--backend", choices=("sim", "dora"), default="sim", help="(default sim)")
     args = ap.parse_args()
     if args.read:
         read_back(args.read)
         return
+    if args.minutes <= 0:
+        ap.error(f"--minutes must be > 0, got {args.minutes}")
     long_s = args.minutes * 60
     # the shorter run: long enough that a keep="none" run compacts several times
     short_s = min(max(long_s / 10, 120.0), long_s / 2)
     with tempfile.TemporaryDirectory() as tmp:
-        d = args.log_dir or tmp
+        d = os.path.abspath(args.log_dir or tmp)
         os.makedirs(d, exist_ok=True)
+        if args.backend == "dora":
+            dora_nodes(short_s, long_s, d)
+            return
         print(f"canonical agent, sim backend, {'no log' if args.no_log else 'with a log'}")
         print(f"{'keep':6} {'sim s':>7} {'steps':>8} {'run s':>7} {'peak MB':>8}   MB/hour")
         for keep in ("all", "none"):

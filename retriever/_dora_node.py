@@ -23,10 +23,12 @@ number travel in dora metadata.
 
 from __future__ import annotations
 
+import bisect
 import functools
 import heapq
 import json
 import os
+import resource
 import signal
 import sys
 import traceback
@@ -67,6 +69,10 @@ SWITCH_INTERVAL_S = 0.0005
 #: (not competing with them for the CPU): the lossless copies of the control data that
 #: the data carried (_send_outputs), and logging the step (_log_new).
 CTRL_DEFER_NS = 2_000_000
+#: how often a node drops the records it has logged and the messages no step here can
+#: read again (Engine.compact): its memory holds about this much of the run, and the
+#: last Engine.TAIL records
+COMPACT_EVERY_NS = 1_000_000_000
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
 BUNDLE_MAX = 64  # messages per dora message
 #: The value bytes a dora message carries in its metadata (as hex), at most: those of
@@ -271,6 +277,13 @@ def _payload(value: Any, n: int) -> list[tuple[Any, int, int]]:
     return out
 
 
+def _rescue_from(stream: Any) -> int:
+    """The index of a received stream's oldest message within ``RESCUE_NS`` (tag
+    time) of its newest (a freed slot's key is -1: never)."""
+    since = (stream.keys[-1] >> MICRO_BITS) - RESCUE_NS
+    return bisect.bisect_left(stream.keys, max(since, 0) << MICRO_BITS)
+
+
 class _Stop(Exception):
     """The dataflow was stopped (dora STOP, SIGINT, SIGTERM)."""
 
@@ -326,6 +339,7 @@ class NodeRun:
             writer=None,  # the node logs each step after sending its outputs (_log_new)
             on_event=self._on_event,
             wall_start=self._wall_start,
+            keep="none",  # what is logged is dropped (_log_new); the run's result is the log's
         )
         local = set(me["flows"])
         self.local = [rt for rt in eng.rt_list if rt.name in local]
@@ -358,12 +372,13 @@ class NodeRun:
         }
         self.sent = {i: 0 for _, i in self.out}
         self.n_logged = 0
+        self.compact_due = 0  # when _log_new next drops what is logged (COMPACT_EVERY_NS)
         self.log_due = 0  # when the records not logged yet are (0: none waiting)
         self.frozen = FrozenGc()
         self.n_drops = 0
         self.out_by_id = {i: stream for stream, i in self.out}
         self.nacked: dict[str, int] = {}  # input -> last nack (monotonic ns)
-        self.nacks = self.resent = 0
+        self.nacks = self.resent = self.resend_gone = 0
         self.late_why = {"dead": 0, "lost": 0, "max_wait": 0}
         self.closed_by: str | None = None
         self.ready: set[str] = set()  # nodes that said they are up (the first node)
@@ -630,7 +645,8 @@ class NodeRun:
     def _log_new(self) -> None:
         """Log the records made since the last call and the messages they output
         (after their messages were sent: encoding a large value for the log never
-        delays its consumers)."""
+        delays its consumers); then drop what is logged and no step here can read
+        again (``Engine.compact``), so a node's memory stays flat over a long run."""
         self.log_due = 0
         eng, w = self.engine, self.writer
         raw = eng.raw
@@ -646,9 +662,13 @@ class NodeRun:
                     pairs = ((rt.out_stream, outs),) if type(outs) is int else outs
                     for stream, i in pairs:
                         w.message(stream.message(i), rec[R.wall_end], full=rt.log_full)
+                self.n_logged = len(raw)
+                now = monotonic_ns()
+                if now >= self.compact_due:  # (the writer set: see Engine.compact)
+                    self.compact_due = now + COMPACT_EVERY_NS
+                    self.n_logged -= len(eng.compact(hold=self._rescued()))
             finally:
                 eng.writer = None
-            self.n_logged = len(raw)
         while self.n_drops < len(eng.drops):
             w.drop(eng.drops[self.n_drops])
             self.n_drops += 1
@@ -809,6 +829,11 @@ class NodeRun:
         if stream is None:
             return
         qs = [int(q) for q in md["q"] if 0 <= int(q) < self.sent[out_id]]
+        # a message dropped from memory (Engine.compact) is not sent again: it was
+        # logged, and the consumer's staleness and loss rules take it from there
+        kept = [q for q in qs if stream.keys[q] >= 0]
+        self.resend_gone += len(qs) - len(kept)
+        qs = kept
         self.resent += len(qs)
         if qs:
             self._send_bundle(self.bundle_out[out_id], [(stream, out_id, q) for q in qs], NO_EXTRA)
@@ -1085,6 +1110,10 @@ class NodeRun:
         status["nacked"] = self.nacks
         status["shm_released"] = self.n_freed
         status["resent"] = self.resent
+        status["resend_gone"] = self.resend_gone
+        status["records_dropped"] = self.engine.raw_dropped
+        status["messages_freed"] = self.engine.messages_freed
+        status["max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         status["pending_watermarks"] = {p: len(v) for p, v in sorted(self.wm_pending.items())}
         status["dead_inputs"] = sorted(self.dead)
         status["dora_errors"] = [self.dora_errors, self.dora_error_msgs]
@@ -1118,6 +1147,11 @@ class NodeRun:
         waiting = sorted(set(names[1:]) - self.ready) if leader else [names[0]]
         raise RuntimeError(f"node {self.name}: no start: waited 60 s for {', '.join(waiting)}")
 
+    def _rescued(self) -> dict[str, int]:
+        """Per input stream, the oldest message ``_log_dead_inputs`` would log now
+        (compaction keeps them: their producer may die before its log has them)."""
+        return {s.name: _rescue_from(s) for s in self.inputs.values() if len(s)}
+
     def _log_dead_inputs(self) -> None:
         """Log what this node received from nodes that died in its last
         ``RESCUE_NS``: a dead node's part loses its unflushed tail (up to its flush
@@ -1128,10 +1162,8 @@ class NodeRun:
             if p is None or (p not in self.dead and p not in self.lost) or not len(stream):
                 continue
             full = self.engine.rts[stream.name.rpartition(".")[0]].log_full
-            last_t = stream.keys[-1] >> MICRO_BITS
-            for i in range(len(stream)):
-                if (stream.keys[i] >> MICRO_BITS) >= last_t - RESCUE_NS:
-                    self.writer.message(stream.message(i), wall_ns(), full=full)
+            for i in range(_rescue_from(stream), len(stream)):
+                self.writer.message(stream.message(i), wall_ns(), full=full)
 
     def _loop(self) -> None:
         until_key = self.until_ns << MICRO_BITS

@@ -486,10 +486,16 @@ class Engine:
 
     def start(self, flows: list[FlowRT] | None = None) -> None:
         """Seed and reset every flow (before the first step); ``flows``: only these
-        (a dora node runs a subset of the program's flows, docs/dora.md)."""
+        (a dora node runs a subset of the program's flows, docs/dora.md), and only
+        their reads hold messages back from :meth:`compact`."""
         for rt in self.rt_list if flows is None else flows:
             rt.latency_rng = seed_flow(rt.flow, self.seed)
             rt.flow.reset()
+        if flows is not None:  # the others step elsewhere: what they read is not kept here
+            local = {rt.index for rt in flows}
+            for readers in self._readers.values():
+                readers[:] = [(f, k) for f, k in readers if f in local]
+            self._outputs_here = sum(len(rt.out_streams) for rt in flows)
         self.start_wall = time_ns()
 
     def step_fn(self, rt: FlowRT) -> Callable[[int, int], None]:
@@ -997,12 +1003,15 @@ class Engine:
         self._read_lo = [[0] * len(rt.ports) for rt in self.rt_list]
         self._ticks_seen = [0] * len(self.rt_list)
         self._freed = {name: 0 for name in self.streams}  # stream -> slots freed
+        self._outputs_here = len(self.streams)  # streams records here output (start)
         self._readers: dict[str, list[tuple[int, int]]] = {name: [] for name in self.streams}
         for rt in self.rt_list:
             for i, s in enumerate(rt.in_streams):
                 self._readers[s.name].append((rt.index, i))
 
-    def compact(self, *, wait_writer: bool = False) -> list[Raw]:
+    def compact(
+        self, *, wait_writer: bool = False, hold: dict[str, int] | None = None
+    ) -> list[Raw]:
         """Drop the records a ``keep="none"``/``"last:N"`` run no longer keeps and free
         the messages no step can read again; return the dropped records (a backend
         forgets what it keeps per record). Counts stay exact (they live on the flows).
@@ -1012,7 +1021,8 @@ class Engine:
         each reader port last consumed — a port's selections never move back, for every
         sync policy — (b) every output of a record still in memory, which the log writer
         may not have written yet (the queue's depth bounds how many) or which ``last:N``
-        keeps, and (c) the stream's newest message.
+        keeps, (c) the stream's newest message, and (d) the message at index
+        ``hold[stream]`` (what a backend needs beyond the records, if anything).
 
         ``wait_writer`` (the sim: virtual time can wait): when the log writer is more
         than a window (:meth:`_window`) of records behind, wait until it has written
@@ -1026,23 +1036,29 @@ class Engine:
                 self.writer.flush()
                 depth = self.writer.statistics()["queue_depth"]
             tail = max(tail, depth + self.TAIL)
-        cut = n - tail
-        if cut <= 0:
-            self.compact_at = n + self.window
-            return []
+        cut = max(0, n - tail)
         self._advance_readers(n)
         dropped = raw[:cut]
-        del raw[:cut]
-        self.raw_dropped += cut
-        self.start_wall = dropped[-1][R.wall_end]
-        late = self.late_dropped
-        for r in dropped:
-            if r[R.late] is not None:
-                late[r[R.flow]] += 1
-        freed = self._free_streams()
-        self.window = self._window(freed, cut)
+        if cut:
+            del raw[:cut]
+            self.raw_dropped += cut
+            self.start_wall = dropped[-1][R.wall_end]
+            late = self.late_dropped
+            for r in dropped:
+                if r[R.late] is not None:
+                    late[r[R.flow]] += 1
+        # messages are freed with no record dropped too (a node of slow flows that
+        # reads fast streams: docs/dora.md)
+        freed = self._free_streams(hold or {})
+        if cut:
+            self.window = self._window(freed, cut)
         self.compact_at = len(raw) + self.window
         return dropped
+
+    @property
+    def messages_freed(self) -> int:
+        """How many messages :meth:`compact` has freed so far, over every stream."""
+        return sum(self._freed.values())
 
     def _window(self, freed_bytes: int, records: int) -> int:
         """Records until the next compaction: :attr:`COMPACT`, or fewer so that a
@@ -1084,10 +1100,11 @@ class Engine:
                 if low is not None and low > marks[k]:
                     marks[k] = low
 
-    def _free_streams(self) -> int:
-        """Free what no step can read again; the bytes of the arrays freed."""
+    def _free_streams(self, hold: dict[str, int]) -> int:
+        """Free what no step can read again, and below ``hold[stream]`` (the index
+        of the oldest message the backend needs kept); the bytes of the arrays freed."""
         held: dict[str, int] = {}  # stream -> lowest output index of a record in memory
-        want = len(self.streams)
+        want = self._outputs_here
         for r in self.raw:
             outs = r[R.outs]
             if outs is None:
@@ -1102,7 +1119,7 @@ class Engine:
         freed = 0
         for name, s in self.streams.items():
             top = len(s) - 1
-            top = min(top, held.get(name, top))
+            top = min(top, held.get(name, top), hold.get(name, top))
             for f, k in self._readers[name]:
                 top = min(top, lo[f][k])
             a = self._freed[name]

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from retriever import Flow, Latest, Pipeline, Rate, Source
+from retriever import Flow, Latest, Pipeline, Rate, Source, Window
 from retriever._osclock import wall_ns
 from retriever.testing import InMemoryActuator
 
@@ -189,4 +189,27 @@ def build_let() -> Pipeline:
     follower = Follower(name="follower") @ Rate(hz=50)
     with Pipeline("DoraLET") as pipe:
         planner.then(follower, sync=Latest())
+    return pipe
+
+
+class Ticks(Source):
+    def step(self, inp: Any) -> int:
+        return self.tick
+
+
+class Recent(Flow):
+    """The newest tick and the sum of the last 50 ms of them."""
+
+    def step(self, inp: Any) -> list[int]:
+        return [-1 if inp.ticks is None else inp.ticks, sum(inp.window)]
+
+
+def build_long() -> Pipeline:
+    """A 1 kHz source read at 10 Hz from another node: in a few seconds its node has
+    records to drop, and the reader's node messages to free (docs/dora.md, "Memory")."""
+    src = Ticks(name="ticks") @ Rate(hz=1000)
+    dst = Recent(name="recent") @ Rate(hz=10, phase=0.0005)
+    with Pipeline("DoraLong") as pipe:
+        src.then(dst, sync=Latest())
+        src.then(dst, sync=Window(duration=0.05), port="window")
     return pipe

@@ -191,6 +191,25 @@ def renders_run(out: str) -> dict[str, Any]:
     }
 
 
+def long_run(out: str) -> dict[str, Any]:
+    """A node drops what it has logged once a second: 3,200 records of a 1 kHz source,
+    its reader's 3,200 messages (docs/dora.md, "Memory")."""
+    log = os.path.join(out, "long.mcap")
+    res = flows.build_long().run(backend="dora", until=3.2, log=log, max_wait=1.0)
+    sim = flows.build_long().run(until=3.2)
+    from retriever.log import open as open_log
+
+    with open_log(log) as r:
+        logged = sum(1 for rec in r.steps() if rec.flow == "ticks")
+    keys = ("ended", "records_dropped", "messages_freed", "max_rss_mb", "resend_gone")
+    return {
+        **_against(res, sim),
+        "logged_ticks": logged,
+        "nodes": {n: {k: s[k] for k in keys} for n, s in res.stats["nodes"].items()},
+        "divergences": len(replay(log, flows.build_long()).divergences),
+    }
+
+
 def modes_run(out: str) -> dict[str, Any]:
     """semantics="arrival" runs; a step that raises ends the run with DoraNodeError;
     with on_error="fault" it is a fault that stops the arm in the other node."""
@@ -241,6 +260,7 @@ SCENARIOS = {
     "modes": modes_run,
     "frames": frames_run,
     "renders": renders_run,
+    "long": long_run,
     "two_canonical": two_canonical,
     "two_kill": two_kill,
     "canonical": canonical_run,

@@ -148,6 +148,45 @@ def test_received_arrays_leave_shared_memory_copied_or_freed_when_unreadable(tmp
     assert r["released"] == {"copied": 0, "dropped": 2 * (n - 1)}
 
 
+def test_a_node_drops_what_it_logged_and_the_run_still_replays(tmp_path) -> None:
+    r = scenario("long", str(tmp_path))
+    assert r["same"], r["diff"]
+    assert r["late"] == 0 and r["divergences"] == 0
+    assert r["logged_ticks"] == 3200  # every record logged before it was dropped
+    ticks, recent = r["nodes"]["ticks"], r["nodes"]["recent"]
+    assert ticks["ended"] == recent["ended"] == "until"
+    # the source's node keeps its last Engine.TAIL records (and the writer's queue);
+    # its outputs are read in another node only, so each dropped record frees its one
+    assert 0 < ticks["records_dropped"] <= 3200 - 1024
+    assert ticks["messages_freed"] == ticks["records_dropped"]
+    # the reader has 32 records, none dropped, and frees what it received but keeps
+    # the last 2 s of it (for the log of a producer that dies: _log_dead_inputs)
+    assert recent["records_dropped"] == 0
+    assert 0 < recent["messages_freed"] <= 3200 - 2000
+    assert ticks["resend_gone"] == 0
+    assert ticks["max_rss_mb"] > 10 and recent["max_rss_mb"] > 10
+
+
+def test_a_message_dropped_from_memory_is_not_sent_again() -> None:
+    from retriever._dora_node import NodeRun
+    from retriever._edges import Stream
+
+    node = NodeRun.__new__(NodeRun)  # only the resend bookkeeping, no dora
+    out = Stream("cam.out")
+    for k in range(4):
+        out.append(k << 20, k, float(k))
+    out.values[:2], out.keys[:2], out.ts[:2] = [None] * 2, [-1] * 2, [-1] * 2  # compacted
+    node.name, node.out_by_id, node.sent = "cam", {"m0": out}, {"m0": 4}
+    node.bundle_out, node.resent, node.resend_gone = {"m0": "b0"}, 0, 0
+    sent: list[tuple[str, list[int]]] = []
+    node._send_bundle = lambda b, msgs, extra: sent.append((b, [q for _, _, q in msgs]))
+    node._resend({"p": "cam", "o": "m0", "q": [0, 1, 2, 3, 7]})  # 7: never sent
+    assert sent == [("b0", [2, 3])]
+    assert node.resent == 2 and node.resend_gone == 2
+    node._resend({"p": "other", "o": "m0", "q": [2]})  # a nack for another node
+    assert len(sent) == 1
+
+
 def test_a_received_array_is_copied_out_once_a_newer_one_arrived() -> None:
     import numpy as np
 
