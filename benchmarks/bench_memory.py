@@ -52,6 +52,7 @@ if what == "run":
     out = {"steps": sum(c["steps"] for c in res.counts.values())}
     if backend == "dora":
         out["nodes"] = {n: s.get("max_rss_mb") for n, s in sorted(res.stats["nodes"].items())}
+        out["compact_ms"] = {n: s.get("compact_ms_max") for n, s in res.stats["nodes"].items()}
 elif what == "open":
     import retriever.log as rlog
     out = {"steps": rlog.open(log).step_count()}
@@ -92,7 +93,7 @@ def dora_nodes(short_s: float, long_s: float, d: str) -> None:
         r = child("run", until, "none", os.path.join(d, f"dora{until:g}.mcap"), "dora")
         runs.append(r)
         print(f"  {until:g} s: {r['steps']:.0f} steps in {r['s']:.1f} s", flush=True)
-    print(f"{'node':22} {'peak MB':>8} {'peak MB':>8}   MB/hour")
+    print(f"{'node':22} {'peak MB':>8} {'peak MB':>8}   MB/hour  longest compaction (ms)")
     print(f"{'':22} {short_s:>7g}s {long_s:>7g}s")
     for n in runs[1]["nodes"]:
         a, b = runs[0]["nodes"].get(n), runs[1]["nodes"][n]
@@ -100,7 +101,7 @@ def dora_nodes(short_s: float, long_s: float, d: str) -> None:
             print(f"{n:22} {a!s:>8} {b!s:>8}   (no status: the node died)")
             continue
         slope = (b - a) / (long_s - short_s) * 3600
-        print(f"{n:22} {a:>8.1f} {b:>8.1f} {slope:9.1f}")
+        print(f"{n:22} {a:>8.1f} {b:>8.1f} {slope:9.1f}  {runs[1]['compact_ms'].get(n)}")
     a, b = runs[0]["rss_mb"], runs[1]["rss_mb"]
     print(f"{'(the launcher)':22} {a:>8.1f} {b:>8.1f} {(b - a) / (long_s - short_s) * 3600:9.1f}")
 

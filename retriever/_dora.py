@@ -33,7 +33,7 @@ import sys
 import tempfile
 import threading
 import tomllib
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -469,6 +469,7 @@ def merge_parts(
     seen_faults: set[tuple[Any, ...]] = set()
     seen_msgs: set[tuple[str, int]] = set()
     opts = dict(options or {})
+    shared = _shared_streams(parts)
     with LogWriter(out_path, ir_json=ir.to_json(), metadata=metadata, **opts) as w:
         for part in parts:
             name = os.path.basename(part)
@@ -480,9 +481,10 @@ def merge_parts(
             try:
                 n_msgs = n_steps = 0
                 for m, data in r.encoded_messages():
-                    if (m.stream, m.seq) in seen_msgs:
-                        continue  # a dead node's message, also logged by a consumer
-                    seen_msgs.add((m.stream, m.seq))
+                    if m.stream in shared:
+                        if (m.stream, m.seq) in seen_msgs:
+                            continue  # a dead node's message, also logged by a consumer
+                        seen_msgs.add((m.stream, m.seq))
                     w.message(m, m.wall_ns, full=m.logged, encoded=data)
                     n_msgs += 1
                 for s in r.steps():
@@ -501,6 +503,27 @@ def merge_parts(
             finally:
                 r.close()
     return info
+
+
+def _shared_streams(parts: list[str]) -> set[str]:
+    """The streams several of ``parts`` log. A message is in two parts only on such a
+    stream (a consumer logs what a producer that died had sent it:
+    ``_dora_node._log_dead_inputs``): the merge checks only these for copies, so it
+    keeps no set of every message of the run. A part that cannot be read is left out
+    (the merge says why)."""
+    from .log import open as open_log_file
+
+    logged_by: Counter[str] = Counter()
+    for part in parts:
+        try:
+            r = open_log_file(part)
+        except (OSError, RetrieverError):
+            continue
+        try:
+            logged_by.update(r.streams())
+        finally:
+            r.close()
+    return {s for s, n in logged_by.items() if n > 1}
 
 
 def _result_from_log(

@@ -373,6 +373,7 @@ class NodeRun:
         self.sent = {i: 0 for _, i in self.out}
         self.n_logged = 0
         self.compact_due = 0  # when _log_new next drops what is logged (COMPACT_EVERY_NS)
+        self.compact_ns_max = 0  # the longest it took
         self.log_due = 0  # when the records not logged yet are (0: none waiting)
         self.frozen = FrozenGc()
         self.n_drops = 0
@@ -667,6 +668,7 @@ class NodeRun:
                 if now >= self.compact_due:  # (the writer set: see Engine.compact)
                     self.compact_due = now + COMPACT_EVERY_NS
                     self.n_logged -= len(eng.compact(hold=self._rescued()))
+                    self.compact_ns_max = max(self.compact_ns_max, monotonic_ns() - now)
             finally:
                 eng.writer = None
         while self.n_drops < len(eng.drops):
@@ -1113,6 +1115,7 @@ class NodeRun:
         status["resend_gone"] = self.resend_gone
         status["records_dropped"] = self.engine.raw_dropped
         status["messages_freed"] = self.engine.messages_freed
+        status["compact_ms_max"] = round(self.compact_ns_max / 1e6, 3)
         status["max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         status["pending_watermarks"] = {p: len(v) for p, v in sorted(self.wm_pending.items())}
         status["dead_inputs"] = sorted(self.dead)

@@ -202,6 +202,7 @@ def long_run(out: str) -> dict[str, Any]:
     with open_log(log) as r:
         logged = sum(1 for rec in r.steps() if rec.flow == "ticks")
     keys = ("ended", "records_dropped", "messages_freed", "max_rss_mb", "resend_gone")
+    keys += ("compact_ms_max",)
     return {
         **_against(res, sim),
         "logged_ticks": logged,

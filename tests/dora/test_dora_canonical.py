@@ -164,6 +164,7 @@ def test_a_node_drops_what_it_logged_and_the_run_still_replays(tmp_path) -> None
     assert recent["records_dropped"] == 0
     assert 0 < recent["messages_freed"] <= 3200 - 2000
     assert ticks["resend_gone"] == 0
+    assert 0 < ticks["compact_ms_max"] < 1000
     assert ticks["max_rss_mb"] > 10 and recent["max_rss_mb"] > 10
 
 
@@ -185,6 +186,30 @@ def test_a_message_dropped_from_memory_is_not_sent_again() -> None:
     assert node.resent == 2 and node.resend_gone == 2
     node._resend({"p": "other", "o": "m0", "q": [2]})  # a nack for another node
     assert len(sent) == 1
+
+
+def test_the_merge_keeps_one_copy_of_a_message_two_parts_logged(tmp_path) -> None:
+    """A consumer logs what a producer that died had sent it: the merge keeps one copy
+    of those, and checks only the streams several parts log (no set of every message)."""
+    from retriever import log as rlog
+    from retriever._dora import _shared_streams, merge_parts
+    from retriever._records import Message
+
+    from .dora_flows import build_long
+
+    ir = build_long().compile()
+    parts = [str(tmp_path / f"{n}.mcap") for n in ("ticks", "recent")]
+    for path, seqs, own in ((parts[0], range(5), "ticks"), (parts[1], range(3, 6), "recent")):
+        with rlog.LogWriter(path, ir_json=ir.to_json()) as w:
+            for q in seqs:  # ticks 3 and 4 in both parts; 5 only in the reader's
+                w.message(Message("ticks.out", q, q << 20, q, q), q)
+            w.message(Message(f"{own}.mine", 0, 0, 0, 7), 0)
+    assert _shared_streams(parts) == {"ticks.out"}
+    info = merge_parts(parts, str(tmp_path / "merged.mcap"), ir, {}, None)
+    assert info["ticks.mcap"]["messages"] == 6 and info["recent.mcap"]["messages"] == 2
+    with rlog.open(str(tmp_path / "merged.mcap")) as r:
+        assert [(m.seq, m.value) for m in r.messages("ticks.out")] == [(q, q) for q in range(6)]
+        assert sorted(r.streams()) == ["recent.mine", "ticks.mine", "ticks.out"]
 
 
 def test_a_received_array_is_copied_out_once_a_newer_one_arrived() -> None:
