@@ -665,7 +665,8 @@ class NodeRun:
                         w.message(stream.message(i), rec[R.wall_end], full=rt.log_full)
                 self.n_logged = len(raw)
                 now = monotonic_ns()
-                if now >= self.compact_due:  # (the writer set: see Engine.compact)
+                # eng.writer is set: compact keeps what the writer's queue still reads
+                if now >= self.compact_due:
                     self.compact_due = now + COMPACT_EVERY_NS
                     self.n_logged -= len(eng.compact(hold=self._rescued()))
                     self.compact_ns_max = max(self.compact_ns_max, monotonic_ns() - now)
