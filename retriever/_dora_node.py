@@ -70,8 +70,8 @@ SWITCH_INTERVAL_S = 0.0005
 #: the data carried (_send_outputs), and logging the step (_log_new).
 CTRL_DEFER_NS = 2_000_000
 #: how often a node drops the records it has logged and the messages no step here can
-#: read again (Engine.compact): its memory holds about this much of the run, and the
-#: last Engine.TAIL records
+#: read again (Engine.compact): it holds about this much of the run, the last
+#: Engine.TAIL records, and the last RESCUE_NS of each received stream
 COMPACT_EVERY_NS = 1_000_000_000
 SHM_MIN_BYTES = 4096  # dora sends messages this large through shared memory
 BUNDLE_MAX = 64  # messages per dora message
@@ -647,7 +647,8 @@ class NodeRun:
         """Log the records made since the last call and the messages they output
         (after their messages were sent: encoding a large value for the log never
         delays its consumers); then drop what is logged and no step here can read
-        again (``Engine.compact``), so a node's memory stays flat over a long run."""
+        again (``Engine.compact``), so a node does not hold a long run's records and
+        values (docs/dora.md, "Memory")."""
         self.log_due = 0
         eng, w = self.engine, self.writer
         raw = eng.raw
